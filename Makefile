@@ -1,0 +1,34 @@
+# Quick start: `make run` (paper scenarios, figures) and `make test` (the test suite).
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+OUT ?= out
+
+.PHONY: run test test-slow lint clean
+
+$(BIN)/activate:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+$(VENV)/.installed: pyproject.toml $(BIN)/activate
+	$(BIN)/pip install --quiet -e '.[test]'
+	touch $@
+
+run: $(VENV)/.installed
+	$(BIN)/jaxmm simulate --system nhh --scenario paper --t-final 20 --out $(OUT)/paper_nhh
+	$(BIN)/jaxmm simulate --system nhnh --scenario paper --t-final 20 --out $(OUT)/paper_nhnh
+	@echo "Figures: $(OUT)/paper_nhh/*.png and $(OUT)/paper_nhnh/*.png"
+
+test: $(VENV)/.installed
+	$(BIN)/ruff check jaxmm tests
+	$(BIN)/python -m pytest -q
+
+test-slow: $(VENV)/.installed
+	$(BIN)/python -m pytest -q -m slow
+
+lint: $(VENV)/.installed
+	$(BIN)/ruff check jaxmm tests
+	$(BIN)/ruff format --check jaxmm tests
+
+clean:
+	rm -rf $(VENV) $(OUT)

@@ -1,0 +1,83 @@
+"""Per-rollout diagnostics, accumulated inside the compiled scan as codes.
+
+Nothing here raises inside compiled code: problems are bits in ``flags``
+(an int32 bitmask), turned into words at the edges by :func:`describe`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._pytree import frozen
+
+NONFINITE = 1  # a state or torque became NaN/inf
+FRENET_PLATFORM = 2  # the platform left its Frenet validity region, 1 - c l <= tol
+FRENET_ARM = 4  # the (nh,nh) tip left its Frenet validity region
+SINGULAR = 8  # K_l (nh,nh) or J (nh,h) near-singular: rcond < tol
+
+FLAG_NAMES = {
+    NONFINITE: "non-finite state or torque",
+    FRENET_PLATFORM: "platform Frenet validity lost (1 - c l <= 0)",
+    FRENET_ARM: "arm Frenet validity lost (1 - c l_m <= 0)",
+    SINGULAR: "K_l or J near-singular",
+}
+
+
+@frozen
+class Diagnostics:
+    """Per-rollout diagnostics (one rollout; batched results carry a leading axis).
+
+    ``flags``: int32 bitmask of the codes above; ``first_flag_step``: step index
+    at which the first flag was raised (-1 if none); ``peak_tau`` (n_tau,):
+    max |tau_i| over the run; ``min_margin_platform``, ``min_margin_arm``: the
+    smallest 1 - c l met; ``min_rcond``: smallest reciprocal condition number
+    of K_l or J; ``max_kl_norm``: largest spectral norm of K_l (nh,nh) or J (nh,h).
+    """
+
+    flags: jax.Array
+    first_flag_step: jax.Array
+    peak_tau: jax.Array
+    min_margin_platform: jax.Array
+    min_margin_arm: jax.Array
+    min_rcond: jax.Array
+    max_kl_norm: jax.Array
+
+
+def init(n_tau: int, dtype) -> Diagnostics:
+    inf = jnp.array(jnp.inf, dtype)
+    return Diagnostics(
+        flags=jnp.array(0, jnp.int32),
+        first_flag_step=jnp.array(-1, jnp.int32),
+        peak_tau=jnp.zeros(n_tau, dtype),
+        min_margin_platform=inf,
+        min_margin_arm=inf,
+        min_rcond=inf,
+        max_kl_norm=jnp.zeros((), dtype),
+    )
+
+
+def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagnostics:
+    """Fold the state ``x`` at step index ``step`` and its StepInfo into ``d``."""
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(info.tau))
+    new = (
+        jnp.where(finite, 0, NONFINITE)
+        | jnp.where(info.margin_platform > frenet_tol, 0, FRENET_PLATFORM)
+        | jnp.where(info.margin_arm > frenet_tol, 0, FRENET_ARM)
+        | jnp.where(info.rcond >= singular_tol, 0, SINGULAR)
+    ).astype(jnp.int32)
+    first = jnp.where((d.first_flag_step < 0) & (new != 0), step, d.first_flag_step).astype(jnp.int32)
+    return Diagnostics(
+        flags=d.flags | new,
+        first_flag_step=first,
+        peak_tau=jnp.fmax(d.peak_tau, jnp.abs(info.tau)),
+        min_margin_platform=jnp.fmin(d.min_margin_platform, info.margin_platform),
+        min_margin_arm=jnp.fmin(d.min_margin_arm, info.margin_arm),
+        min_rcond=jnp.fmin(d.min_rcond, info.rcond),
+        max_kl_norm=jnp.fmax(d.max_kl_norm, info.kl_norm),
+    )
+
+
+def describe(flags: int) -> list[str]:
+    """Words for a flags bitmask (empty list: no problem met)."""
+    return [name for bit, name in FLAG_NAMES.items() if int(flags) & bit]

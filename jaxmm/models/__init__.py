@@ -1,0 +1,1 @@
+"""Mechanisms (bodies, constraints, inputs) and the generic Lagrangian reduction."""

@@ -1,0 +1,250 @@
+"""The public entry point: validated, jitted, batched rollouts.
+
+    sim = Simulator("nhnh", t_final=20.0, dt=1e-3, save_dt=0.01)
+    res = sim.run()                       # the paper scenario, one rollout
+    res = sim.run(x0=x0s)                 # x0s (B, 11): a batch over initial states
+    res = sim.run(gains=stack_gains(...)) # a batch over gains; any combination zips
+
+Batching is inferred per argument: a leaf with one more leading axis than the
+system's template (``system.paper_state()``, ``system.Gains()``,
+``system.Params()``, ``system.paper_task()``) is batched along it; all batched
+arguments must share the batch size B (use :func:`grid` for outer products).
+One ``jit`` per (which arguments are batched); new values of states, gains or
+parameters reuse the compiled code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .diagnostics import Diagnostics
+from .errors import InputError
+from .integrate import rollout
+from .models.lagrange import CORIOLIS_FACTORIZATIONS
+from .systems import MODES, System, get_system
+
+_ARGS = ("x0", "gains", "plant", "nominal", "task")
+
+
+def step_plan(t_final: float, dt: float, save_dt: float | None):
+    """(n_steps, dt_used, save_every): the horizon is kept exactly.
+
+    ``dt`` is an upper bound: the step used is t_final / ceil(t_final / dt);
+    ``save_every`` is the whole number of steps nearest to save_dt / dt_used
+    that divides n_steps (``save_dt=None``: only the start and end states).
+    """
+    for key, val in (("t_final", t_final), ("dt", dt)):
+        if not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+            raise InputError(f"{key} must be a positive finite number of seconds, got {val!r}")
+    n_steps = max(1, math.ceil(t_final / dt - 1e-9))
+    dt_used = t_final / n_steps
+    if save_dt is None:
+        return n_steps, dt_used, n_steps
+    if not isinstance(save_dt, (int, float)) or not math.isfinite(save_dt) or save_dt <= 0:
+        raise InputError(f"save_dt must be a positive finite number of seconds, got {save_dt!r}")
+    want = max(1, min(n_steps, round(save_dt / dt_used)))
+    divisors = [k for k in range(1, n_steps + 1) if n_steps % k == 0] if n_steps < 10**7 else [1]
+    return n_steps, dt_used, min(divisors, key=lambda k: (abs(k - want), k))
+
+
+def _leaf_info(name, value, template):
+    """(batch size or None, value with leaves as arrays); checks shapes against the template."""
+    try:
+        leaves, treedef = jax.tree_util.tree_flatten(value)
+        t_leaves, t_treedef = jax.tree_util.tree_flatten(template)
+    except Exception as exc:  # pragma: no cover - defensive
+        raise InputError(f"{name}: cannot read {value!r}: {exc}") from None
+    if treedef != t_treedef:
+        raise InputError(f"{name} must be a {type(template).__name__}, got {type(value).__name__}")
+    sizes, out = set(), []
+    for leaf, t_leaf in zip(leaves, t_leaves, strict=False):
+        arr, t_shape = jnp.asarray(leaf), jnp.shape(t_leaf)
+        if arr.shape == t_shape:
+            pass
+        elif arr.ndim == len(t_shape) + 1 and arr.shape[1:] == t_shape:
+            sizes.add(arr.shape[0])
+        else:
+            raise InputError(f"{name}: a leaf has shape {arr.shape}; expected {t_shape} or (batch, *{t_shape})")
+        out.append(arr)
+    if len(sizes) > 1:
+        raise InputError(f"{name}: batched leaves have different batch sizes {sorted(sizes)}")
+    return (sizes.pop() if sizes else None), jax.tree_util.tree_unflatten(treedef, out)
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    """A (possibly batched) rollout. Arrays carry a leading batch axis when ``batch_size`` is not None.
+
+    ``t`` (n_save + 1,); ``state`` (..., n_save + 1, n_x); ``tau`` (..., n_save + 1, n_tau);
+    ``diagnostics``: a Diagnostics of (...,)-shaped arrays. ``inputs`` holds the
+    x0, gains, plant, nominal and task the rollouts used.
+    """
+
+    system: System
+    mode: str
+    t: np.ndarray
+    state: np.ndarray
+    tau: np.ndarray
+    diagnostics: Diagnostics
+    inputs: dict
+    batch_size: int | None
+    dt: float
+
+    def column(self, name: str) -> np.ndarray:
+        """A state entry by its layout name, shape (..., n_save + 1)."""
+        return self.state[..., self.system.state_names.index(name)]
+
+
+class Simulator:
+    """Jitted (batched) rollouts of one system in one mode with one step plan.
+
+    Args:
+      system: "nhh" or "nhnh" (or a System).
+      t_final: horizon in seconds (> 0).
+      dt: largest RK4 step in seconds (> 0); see :func:`step_plan`.
+      mode: "dynamic" (plant + dynamic controller) or "kinematic" (zeta = zeta_r).
+      save_dt: interval of the saved trajectory (None: start and end only).
+      coriolis: "christoffel" (default; C_K = 0) or "alternative".
+      correction: whether the dynamic controller adds C_K (paper (32), (38)).
+      singular_tol: rcond of K_l or J below which SINGULAR is flagged.
+      frenet_tol: 1 - c l at or below which Frenet validity counts as lost.
+      dtype: "float64" (default; needs ``jax.config.update("jax_enable_x64", True)``)
+        or "float32".
+    """
+
+    def __init__(self, system, *, t_final, dt, mode="dynamic", save_dt=None, coriolis="christoffel",
+                 correction=True, singular_tol=1e-6, frenet_tol=0.0, dtype="float64"):  # fmt: skip
+        self.system = get_system(system)
+        if mode not in MODES:
+            raise InputError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
+        if coriolis not in CORIOLIS_FACTORIZATIONS:
+            raise InputError(
+                f"unknown Coriolis factorization {coriolis!r}; expected one of {list(CORIOLIS_FACTORIZATIONS)}"
+            )
+        if dtype not in ("float64", "float32"):
+            raise InputError(f"dtype must be 'float64' or 'float32', got {dtype!r}")
+        if dtype == "float64" and not jax.config.jax_enable_x64:
+            raise InputError(
+                "float64 needs JAX's x64 mode: call jax.config.update('jax_enable_x64', True) "
+                "before using jaxmm (or pass dtype='float32')"
+            )
+        self.mode, self.coriolis, self.correction = mode, coriolis, bool(correction)
+        self.dtype = jnp.dtype(dtype)
+        self.t_final = float(t_final) if isinstance(t_final, (int, float)) else t_final
+        self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt, save_dt)
+        self.n_save = self.n_steps // self.save_every
+        self._opts = dict(mode=mode, coriolis=coriolis, correction=self.correction,
+                          singular_tol=float(singular_tol), frenet_tol=float(frenet_tol))  # fmt: skip
+        self.n_traces = 0  # incremented each time the rollout is traced (compiled)
+        self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model"))
+
+    # --- defaults and validation -----------------------------------------------
+    def templates(self):
+        s = self.system
+        return dict(x0=s.paper_state(), gains=s.Gains(), plant=s.Params(), nominal=s.Params(), task=s.paper_task())
+
+    def prepare(self, x0=None, gains=None, plant=None, nominal=None, task=None):
+        """Fill defaults (paper scenario; nominal defaults to plant), check shapes, cast dtypes.
+
+        Returns (args dict, in_axes tuple, batch size or None).
+        """
+        tmpl = self.templates()
+        given = dict(x0=x0, gains=gains, plant=plant, nominal=nominal if nominal is not None else plant, task=task)
+        args, axes, sizes = {}, [], {}
+        for name in _ARGS:
+            val = given[name] if given[name] is not None else tmpl[name]
+            if name == "x0":
+                arr = jnp.asarray(val)
+                n = self.system.n_x
+                if arr.ndim not in (1, 2) or arr.shape[-1] != n:
+                    raise InputError(
+                        f"x0 has shape {arr.shape}; system {self.system.name} expects ({n},) or (batch, {n}): "
+                        f"({', '.join(self.system.state_names)})"
+                    )
+                size, val = (arr.shape[0] if arr.ndim == 2 else None), arr
+            else:
+                size, val = _leaf_info(name, val, tmpl[name])
+            args[name] = jax.tree_util.tree_map(
+                lambda a: jnp.asarray(a, self.dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.number) else a, val
+            )
+            axes.append(None if size is None else 0)
+            if size is not None:
+                sizes[name] = size
+        if len(set(sizes.values())) > 1:
+            raise InputError(
+                f"batched arguments disagree on the batch size: {sizes}; use jaxmm.grid for outer products"
+            )
+        return args, tuple(axes), (next(iter(sizes.values())) if sizes else None)
+
+    # --- compiled core -------------------------------------------------------------
+    def _single(self, x0, gains, plant, nominal, task):
+        return rollout(self.system, x0, gains, plant, nominal, task, dt=jnp.asarray(self.dt, self.dtype),
+                       n_save=self.n_save, save_every=self.save_every, **self._opts)  # fmt: skip
+
+    def _batched(self, x0, gains, plant, nominal, task, in_axes, exact_model):
+        self.n_traces += 1
+        single = self._single
+        if exact_model:  # pass one pytree as both, so the plant's reduction is reused (systems.base)
+            single = lambda x0, g, p, _n, tk: self._single(x0, g, p, p, tk)  # noqa: E731
+        fn = single if all(a is None for a in in_axes) else jax.vmap(single, in_axes=in_axes)
+        return fn(x0, gains, plant, nominal, task)
+
+    def run(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> Result:
+        """Run the rollout(s); omitted arguments take the paper scenario's values."""
+        args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
+        exact = _same_values(args["plant"], args["nominal"])
+        xs, taus, diag = self._jitted(**args, in_axes=in_axes, exact_model=exact)
+        t = np.arange(self.n_save + 1) * self.save_every * self.dt
+        if size is not None and all(a is None for a in in_axes):  # pragma: no cover
+            size = None
+        return Result(
+            system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
+            diagnostics=jax.tree_util.tree_map(np.asarray, diag), inputs=args, batch_size=size, dt=self.dt,
+        )  # fmt: skip
+
+    def signals(self, result: Result) -> dict[str, np.ndarray]:
+        """The system's error signals and Lyapunov functions along a result's saved states.
+
+        Each entry has shape (..., n_save + 1[, k]) like ``result.state``.
+        """
+        a = result.inputs
+        sig = lambda x, g, n, tk: self.system.signals(x, g, n, tk, self.coriolis)  # noqa: E731
+        over_time = jax.vmap(sig, in_axes=(0, None, None, None))
+        fn = over_time
+        if result.batch_size is not None:
+            _, axes, _ = self.prepare(a["x0"], a["gains"], a["plant"], a["nominal"], a["task"])
+            fn = jax.vmap(over_time, in_axes=(0, axes[1], axes[3], axes[4]))
+        out = jax.jit(fn)(jnp.asarray(result.state), a["gains"], a["nominal"], a["task"])
+        return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _same_values(a, b) -> bool:
+    """Whether two parameter pytrees hold identical values (then the model is exact)."""
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    if len(la) != len(lb):
+        return False
+    return all(x.shape == y.shape and bool(jnp.all(x == y)) for x, y in zip(la, lb, strict=True))
+
+
+def stack(objs):
+    """Stack a list of same-kind pytrees (gains, params) into one batched pytree."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *objs)
+
+
+def grid(**axes):
+    """Outer product of per-argument batches: ``grid(x0=x0s, gains=gain_list)``.
+
+    Each value is a list of single instances (or an array of states, one per
+    row). Returns a dict of batched arguments for :meth:`Simulator.run` whose
+    batch enumerates the product in C order (last argument fastest).
+    """
+    names = list(axes)
+    lists = [list(v) for v in axes.values()]
+    combos = list(itertools.product(*lists))
+    return {n: stack([c[i] for c in combos]) for i, n in enumerate(names)}

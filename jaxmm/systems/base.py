@@ -1,0 +1,162 @@
+"""What the two closed loops share: state layout, the plant, the mode switch.
+
+A system is a static Python object (never traced). Its numerical methods are
+pure functions of one instance: ``x`` (n_x,), a gains pytree, plant and
+nominal parameter pytrees and a task pytree (the desired paths). Batching is
+done by the caller (``jaxmm.simulate``) with ``vmap``.
+
+The closed-loop right-hand side has two modes (static):
+- ``"dynamic"``: the plant Q* zetadot + C* zeta + D* = B* tau (plant
+  parameters) driven by the dynamic controller (nominal parameters);
+- ``"kinematic"`` (ideal): zeta = zeta_r exactly; the velocity slots of the
+  state then carry zeta_r (set at the start, advanced with its exact
+  derivative) and are never read by the right-hand side.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .._pytree import frozen
+from ..controllers import computed_torque
+from ..linalg import extreme_singular_values
+from ..models import lagrange
+
+MODES = ("dynamic", "kinematic")
+
+
+@frozen
+class StepInfo:
+    """Per-evaluation by-products of the right-hand side (used for diagnostics and output).
+
+    ``tau`` (n_tau,) applied torques (zeros in kinematic mode); ``zeta_r`` (m,)
+    reference velocities; ``margin_platform``, ``margin_arm``: 1 - c l of the
+    platform and of the arm's Frenet frame (+inf where the arm has none);
+    ``rcond``: reciprocal condition number of K_l (nh,nh) or J (nh,h);
+    ``kl_norm``: spectral norm of K_l (nh,nh) or J (nh,h).
+    """
+
+    tau: jax.Array
+    zeta_r: jax.Array
+    margin_platform: jax.Array
+    margin_arm: jax.Array
+    rcond: jax.Array
+    kl_norm: jax.Array
+
+
+def conditioning(M):
+    """(rcond, spectral norm) of a 2x2 or 3x3 matrix, in closed form."""
+    lo, hi = extreme_singular_values(M)
+    return lo / hi, hi
+
+
+class System:
+    """Base class; see :mod:`jaxmm.systems.nhh` and :mod:`jaxmm.systems.nhnh`."""
+
+    name: str
+    description: str
+    mechanism: object
+    Params: type
+    Gains: type
+    Task: type
+    q_names: tuple[str, ...]
+    zeta_names: tuple[str, ...]
+    ctrl_names: tuple[str, ...] = ()
+    tau_names: tuple[str, ...]
+    gain_conditions: dict[str, str] = {}
+
+    # --- layout ---------------------------------------------------------------
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.q_names + self.zeta_names + self.ctrl_names
+
+    @property
+    def n_x(self) -> int:
+        return len(self.state_names)
+
+    def split(self, x):
+        """(q, zeta, c): coordinates, auxiliary velocities, controller states."""
+        nq, nz = len(self.q_names), len(self.zeta_names)
+        return x[:nq], x[nq : nq + nz], x[nq + nz :]
+
+    def __repr__(self):
+        return f"<jaxmm system {self.name}>"
+
+    # --- to be provided by subclasses -----------------------------------------
+    def paper_state(self):
+        raise NotImplementedError
+
+    def paper_gains(self):
+        raise NotImplementedError
+
+    def paper_task(self):
+        raise NotImplementedError
+
+    def K_diag(self, gains):
+        raise NotImplementedError
+
+    def reference(self, q, c, gains, nominal, task):
+        """(zeta_r, cdot, info): kinematic controller. ``cdot`` is the controller-state derivative."""
+        raise NotImplementedError
+
+    # --- shared ---------------------------------------------------------------
+    def reduced(self, q, zeta, params, coriolis="christoffel"):
+        return lagrange.reduce(self.mechanism, q, zeta, params, coriolis)
+
+    def linearized_reference(self, q, c, gains, nominal, task):
+        """(zeta_r, cdot, info, rate) where ``rate(qdot, cdot)`` is the exact time derivative of zeta_r.
+
+        The reference depends on positions only (q and, for (nh,h), s), so the
+        derivative along the motion is one forward-mode product (no finite
+        differences, no second evaluation of the controller).
+        """
+
+        def ref(q_, c_):
+            zr, cdot, info = self.reference(q_, c_, gains, nominal, task)
+            return zr, (cdot, info)
+
+        zr, lin, (cdot, info) = jax.linearize(ref, q, c, has_aux=True)
+        return zr, cdot, info, lin
+
+    def rhs(self, x, gains, plant, nominal, task, *, mode="dynamic", coriolis="christoffel", correction=True):
+        """Closed-loop xdot (n_x,) and a StepInfo.
+
+        The controller differentiates its reference along the motion it
+        believes in, qdot = G(q; nominal) zeta; the plant moves with
+        G(q; plant) zeta (they differ only under model mismatch in a2, a3).
+        """
+        q, zeta, c = self.split(x)
+        mech = self.mechanism
+        zr, cdot, info, rate = self.linearized_reference(q, c, gains, nominal, task)
+        if mode == "kinematic":
+            zr_dot = rate(mech.G(q, nominal) @ zr, cdot)
+            tau = jnp.zeros(mech.n_tau, x.dtype)
+            xdot = jnp.concatenate([mech.G(q, plant) @ zr, zr_dot, cdot])
+        elif mode == "dynamic":
+            zr_dot = rate(mech.G(q, nominal) @ zeta, cdot)
+            red_c = self.reduced(q, zeta, nominal, coriolis)
+            tau = computed_torque(red_c, zeta, zr, zr_dot, self.K_diag(gains), correction)
+            # An exact model (the same pytree passed as plant and nominal) is reduced once.
+            red_p = red_c if plant is nominal else self.reduced(q, zeta, plant, coriolis)
+            zeta_dot = jnp.linalg.solve(red_p.Qs, red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds)
+            xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
+        else:
+            raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
+        return xdot, StepInfo(tau=tau, zeta_r=zr, **info)
+
+    def initial_state(self, x0, gains, nominal, task, mode):
+        """The state a rollout starts from: x0, with zeta := zeta_r(x0) in kinematic mode."""
+        if mode != "kinematic":
+            return x0
+        q, _, c = self.split(x0)
+        zr, _, _ = self.reference(q, c, gains, nominal, task)
+        return jnp.concatenate([q, zr, c])
+
+    def energy(self, x, params):
+        """T + U of the mechanism (potential from world z = 0)."""
+        q, zeta, _ = self.split(x)
+        qdot = self.mechanism.G(q, params) @ zeta
+        return lagrange.kinetic_energy(self.mechanism, q, qdot, params) + lagrange.potential_energy(
+            self.mechanism, q, params
+        )

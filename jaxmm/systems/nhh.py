@@ -1,0 +1,113 @@
+"""(nh,h): unicycle + holonomic RTR arm; Samson + Galicki + dynamic controller (32).
+
+State (13,): (x, y, theta, th1, th2, th3 | v, omega, th1dot, th2dot, th3dot | s, sdot);
+s, sdot are the path-parametrisation controller's states (paper (31)).
+Inputs tau (5,): (tau_R, tau_L, tau_1, f_2, tau_3).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .._pytree import frozen, static
+from ..controllers import path_acceleration, samson
+from ..models.mobile_manipulator import RTRMobileManipulator, RTRParams
+from ..paths import Line, SpatialLine, frenet
+from .base import System, conditioning
+
+
+@frozen
+class NhhGains:
+    """Gains of the (nh,h) loop. K2 is used both in K = diag(K1, K1, K2, K2, K2) of (32)
+    and in the 2 K2 e_p^T F term of (31): the paper's Lyapunov function (34) needs them equal."""
+
+    v: float = 1.0
+    k2: float = 0.1
+    k3: float = 1.0
+    K1: float = 1.0
+    K2: float = 0.01
+    Kd: float = 1.0
+    Km: float = 1.0
+
+
+def unit_gamma(s):
+    """gamma(s) = 1 (the paper's choice)."""
+    return 1.0 + 0.0 * s
+
+
+@frozen
+class NhhTask:
+    """Desired paths: the platform's planar path, the arm's spatial path Pi(s) in B, s_max, gamma(s)."""
+
+    platform_path: object
+    arm_path: object
+    s_max: float = 0.2
+    gamma: object = static(unit_gamma)
+
+
+class _NHH(System):
+    name = "nhh"
+    description = "unicycle + holonomic RTR arm, type (nh,h)"
+    mechanism = RTRMobileManipulator()
+    Params = RTRParams
+    Gains = NhhGains
+    Task = NhhTask
+    q_names = ("x", "y", "theta", "th1", "th2", "th3")
+    zeta_names = ("v", "omega", "th1dot", "th2dot", "th3dot")
+    ctrl_names = ("s", "sdot")
+    tau_names = ("tau_R", "tau_L", "tau_1", "f_2", "tau_3")
+    gain_conditions = {"k3": "k3 > 1/2", "K1": "K1 > 1/2"}  # Theorem 1
+
+    def paper_state(self):
+        return jnp.array([0.0, 2.0, 0.75 * jnp.pi, 0.0, 0.6732, -jnp.pi / 3] + [0.0] * 7)
+
+    def paper_gains(self):
+        return NhhGains()
+
+    def paper_task(self):
+        h = jnp.sqrt(2.0) / 2
+        return NhhTask(
+            platform_path=Line(point=jnp.array([0.0, h]), angle=jnp.array(0.0)),
+            arm_path=SpatialLine(point=jnp.array([0.4, 0.0, 0.5]), direction=jnp.array([0.0, 0.866, 0.5])),
+            s_max=jnp.array(0.2),
+        )
+
+    def K_diag(self, g):
+        return jnp.stack([g.K1, g.K1, g.K2, g.K2, g.K2])
+
+    def arm_errors(self, q_r, s, nominal, task):
+        """e_p = k(q_r) - Pi(s) (3,) and J = dk/dq_r (3, 3), nominal kinematics."""
+        k_fn = self.mechanism.end_effector
+        J = jax.jacfwd(k_fn)(q_r, nominal)
+        return k_fn(q_r, nominal) - task.arm_path.position(s), J
+
+    def reference(self, q, c, g, nominal, task):
+        fr = frenet(task.platform_path, q[:2], q[2])
+        eta_r = samson(fr, g.v, g.k2, g.k3)
+        s, sdot = c[0], c[1]
+        e_p, J = self.arm_errors(q[3:6], s, nominal, task)
+        sddot = path_acceleration(s, sdot, e_p, task.arm_path, task.s_max, task.gamma, g.Kd, g.Km, g.K2)
+        rcond, norm = conditioning(J)
+        info = dict(margin_platform=fr.margin, margin_arm=jnp.inf + 0.0 * s, rcond=rcond, kl_norm=norm)
+        return jnp.concatenate([eta_r, -J.T @ e_p]), jnp.stack([sdot, sddot]), info
+
+    def signals(self, x, g, nominal, task, coriolis="christoffel"):
+        """Error signals and Lyapunov functions at state x (dict of arrays)."""
+        q, zeta, c = self.split(x)
+        fr = frenet(task.platform_path, q[:2], q[2])
+        zr, _, _ = self.reference(q, c, g, nominal, task)
+        e_p, _ = self.arm_errors(q[3:6], c[0], nominal, task)
+        E = zeta - zr
+        Qs = self.reduced(q, zeta, nominal, coriolis).Qs
+        e_s = c[0] - task.s_max
+        V1 = 0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2
+        VE = 0.5 * E @ Qs @ E
+        W = V1 + VE + 0.5 * c[1] ** 2 + 0.5 * task.gamma(c[0]) * g.Km * e_s**2 + g.K2 * e_p @ e_p  # (34)
+        return dict(
+            l=fr.l, theta_err=fr.theta, s_platform=fr.s, margin_platform=fr.margin,
+            e_x=e_p[0], e_y=e_p[1], e_z=e_p[2], e_s=e_s, E=E, V1=V1, V_E=VE, lyapunov=W,
+        )  # fmt: skip
+
+
+NHH = _NHH()

@@ -1,0 +1,5 @@
+"""Test configuration: float64 everywhere (the project's default for correctness)."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
