@@ -12,12 +12,14 @@ correctness) needs ``jax.config.update("jax_enable_x64", True)`` first.
 from . import diagnostics, paths
 from .errors import InputError
 from .integrate import rk4_step, rollout
+from .scenario import Scenario, apply_overrides, scenario
 from .simulate import Result, Simulator, grid, stack, step_plan
 from .systems import NHH, NHNH, SYSTEMS, get_system
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "InputError", "Result", "Simulator", "grid", "stack", "step_plan", "rk4_step", "rollout",
+    "InputError", "Result", "Scenario", "apply_overrides", "scenario", "Simulator", "grid", "stack", "step_plan",
+    "rk4_step", "rollout",
     "NHH", "NHNH", "SYSTEMS", "get_system", "diagnostics", "paths",
 ]  # fmt: skip

@@ -145,6 +145,16 @@ class System:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
         return xdot, StepInfo(tau=tau, zeta_r=zr, **info)
 
+    def plant_rhs(self, x, tau, plant, coriolis="christoffel"):
+        """Open-loop plant: xdot (n_x,) under torques ``tau`` (n_tau,); controller states frozen.
+
+        qdot = G zeta, zetadot = Q*^-1 (B* tau - C* zeta - D*).
+        """
+        q, zeta, c = self.split(x)
+        red = self.reduced(q, zeta, plant, coriolis)
+        zeta_dot = jnp.linalg.solve(red.Qs, red.Bs @ tau - red.Cs @ zeta - red.Ds)
+        return jnp.concatenate([red.G @ zeta, zeta_dot, jnp.zeros_like(c)])
+
     def initial_state(self, x0, gains, nominal, task, mode):
         """The state a rollout starts from: x0, with zeta := zeta_r(x0) in kinematic mode."""
         if mode != "kinematic":
