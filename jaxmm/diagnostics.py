@@ -29,7 +29,9 @@ class Diagnostics:
     """Per-rollout diagnostics (one rollout; batched results carry a leading axis).
 
     ``flags``: int32 bitmask of the codes above; ``first_flag_step``: step index
-    at which the first flag was raised (-1 if none); ``peak_tau`` (n_tau,):
+    at which the first flag was raised (-1 if none); ``first_step`` (4,): the
+    same per flag, in the order NONFINITE, FRENET_PLATFORM, FRENET_ARM,
+    SINGULAR; ``peak_tau`` (n_tau,):
     max |tau_i| over the run; ``min_margin_platform``, ``min_margin_arm``: the
     smallest 1 - c l met; ``min_rcond``: smallest reciprocal condition number
     of K_l or J; ``max_kl_norm``: largest spectral norm of K_l (nh,nh) or J (nh,h).
@@ -37,6 +39,7 @@ class Diagnostics:
 
     flags: jax.Array
     first_flag_step: jax.Array
+    first_step: jax.Array
     peak_tau: jax.Array
     min_margin_platform: jax.Array
     min_margin_arm: jax.Array
@@ -49,6 +52,7 @@ def init(n_tau: int, dtype) -> Diagnostics:
     return Diagnostics(
         flags=jnp.array(0, jnp.int32),
         first_flag_step=jnp.array(-1, jnp.int32),
+        first_step=jnp.full(len(FLAG_NAMES), -1, jnp.int32),
         peak_tau=jnp.zeros(n_tau, dtype),
         min_margin_platform=inf,
         min_margin_arm=inf,
@@ -67,9 +71,12 @@ def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagno
         | jnp.where(info.rcond >= singular_tol, 0, SINGULAR)
     ).astype(jnp.int32)
     first = jnp.where((d.first_flag_step < 0) & (new != 0), step, d.first_flag_step).astype(jnp.int32)
+    bits = jnp.array(list(FLAG_NAMES), jnp.int32)
+    first_each = jnp.where((d.first_step < 0) & ((new & bits) != 0), step, d.first_step).astype(jnp.int32)
     return Diagnostics(
         flags=d.flags | new,
         first_flag_step=first,
+        first_step=first_each,
         peak_tau=jnp.fmax(d.peak_tau, jnp.abs(info.tau)),
         min_margin_platform=jnp.fmin(d.min_margin_platform, info.margin_platform),
         min_margin_arm=jnp.fmin(d.min_margin_arm, info.margin_arm),

@@ -10,7 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import diagnostics as _diag
+from . import summaries as _summ
+from .summaries import SummaryConfig
 
 
 def rk4_step(f, x, dt):
@@ -23,38 +24,48 @@ def rk4_step(f, x, dt):
 
 
 def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, mode="dynamic",
-            coriolis="christoffel", correction=True, singular_tol=1e-6, frenet_tol=0.0):  # fmt: skip
+            coriolis="christoffel", correction=True, singular_tol=1e-6, frenet_tol=0.0,
+            summary: SummaryConfig | None = None):  # fmt: skip
     """Integrate one closed loop for ``n_save * save_every`` RK4 steps of size ``dt``.
 
     Returns ``(xs, taus, diag)``: states (n_save + 1, n_x) and torques
     (n_save + 1, n_tau) at t = k * save_every * dt, k = 0..n_save, and the
     :class:`~jaxmm.diagnostics.Diagnostics` of every step (and the end state).
-    Only the decimated trajectory is kept: memory does not grow with
-    ``save_every``. In kinematic mode the velocity slots are first set to zeta_r(x0).
+    With ``summary`` (a :class:`~jaxmm.summaries.SummaryConfig`), a fourth
+    item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the decimated trajectory is kept:
+    memory does not grow with ``save_every``. In kinematic mode the velocity
+    slots are first set to zeta_r(x0).
     """
+    cfg = summary or SummaryConfig()
+    n_steps = n_save * save_every
 
     def f(x):
         return system.rhs(x, gains, plant, nominal, task, mode=mode, coriolis=coriolis, correction=correction)
 
-    upd = lambda d, k, x, info: _diag.update(d, k, x, info, singular_tol=singular_tol, frenet_tol=frenet_tol)  # noqa: E731
+    def upd(acc, k, x, info):
+        return _summ.update(acc, k, x, info, dt=dt, t_tail=cfg.tail_start * n_steps * dt, cfg=cfg,
+                            singular_tol=singular_tol, frenet_tol=frenet_tol)  # fmt: skip
 
     def step(carry, j):
-        x, d, k, tau_saved = carry
+        x, acc, k, tau_saved = carry
         x_new, info = rk4_step(f, x, dt)
         # The saved torque is the one applied at the block's first state (RK4 stage 1);
         # selecting it here keeps a single RK4 copy in the compiled loop body.
         tau_saved = jnp.where(j == 0, info.tau, tau_saved)
-        return (x_new, upd(d, k, x, info), k + 1, tau_saved), None
+        return (x_new, upd(acc, k, x, info), k + 1, tau_saved), None
 
     def block(carry, _):
-        x, d, k = carry
+        x, acc, k = carry
         tau0 = jnp.zeros(system.mechanism.n_tau, x.dtype)
-        (x_end, d, k, tau), _ = jax.lax.scan(step, (x, d, k, tau0), jnp.arange(save_every))
-        return (x_end, d, k), (x, tau)
+        (x_end, acc, k, tau), _ = jax.lax.scan(step, (x, acc, k, tau0), jnp.arange(save_every))
+        return (x_end, acc, k), (x, tau)
 
     x0 = system.initial_state(x0, gains, nominal, task, mode)
-    d0 = _diag.init(system.mechanism.n_tau, x0.dtype)
-    (xT, d, k), (xs, taus) = jax.lax.scan(block, (x0, d0, jnp.array(0, jnp.int32)), None, length=n_save)
+    acc0 = _summ.init(system.mechanism.n_tau, x0.dtype)
+    (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)
     _, infoT = f(xT)
-    d = upd(d, k, xT, infoT)
-    return jnp.concatenate([xs, xT[None]]), jnp.concatenate([taus, infoT.tau[None]]), d
+    acc = upd(acc, k, xT, infoT)
+    xs, taus = jnp.concatenate([xs, xT[None]]), jnp.concatenate([taus, infoT.tau[None]])
+    if summary is None:
+        return xs, taus, acc.diag
+    return xs, taus, acc.diag, _summ.finalize(acc, dt=dt, n_steps=n_steps, cfg=cfg)

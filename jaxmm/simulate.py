@@ -27,6 +27,7 @@ from .diagnostics import Diagnostics
 from .errors import InputError
 from .integrate import rollout
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
+from .summaries import SummaryConfig
 from .systems import MODES, System, get_system
 
 _ARGS = ("x0", "gains", "plant", "nominal", "task")
@@ -82,7 +83,9 @@ class Result:
     """A (possibly batched) rollout. Arrays carry a leading batch axis when ``batch_size`` is not None.
 
     ``t`` (n_save + 1,); ``state`` (..., n_save + 1, n_x); ``tau`` (..., n_save + 1, n_tau);
-    ``diagnostics``: a Diagnostics of (...,)-shaped arrays. ``inputs`` holds the
+    ``diagnostics``: a Diagnostics of (...,)-shaped arrays; ``summary``: the
+    in-scan metrics of :func:`jaxmm.summaries.finalize` (final/peak errors,
+    settling time, convergence rate, outcome code, ...). ``inputs`` holds the
     x0, gains, plant, nominal and task the rollouts used.
     """
 
@@ -92,6 +95,7 @@ class Result:
     state: np.ndarray
     tau: np.ndarray
     diagnostics: Diagnostics
+    summary: dict
     inputs: dict
     batch_size: int | None
     dt: float
@@ -114,12 +118,13 @@ class Simulator:
       correction: whether the dynamic controller adds C_K (paper (32), (38)).
       singular_tol: rcond of K_l or J below which SINGULAR is flagged.
       frenet_tol: 1 - c l at or below which Frenet validity counts as lost.
+      summary: settings of the in-scan summaries (a SummaryConfig; default SummaryConfig()).
       dtype: "float64" (default; needs ``jax.config.update("jax_enable_x64", True)``)
         or "float32".
     """
 
     def __init__(self, system, *, t_final, dt, mode="dynamic", save_dt=None, coriolis="christoffel",
-                 correction=True, singular_tol=1e-6, frenet_tol=0.0, dtype="float64"):  # fmt: skip
+                 correction=True, singular_tol=1e-6, frenet_tol=0.0, summary=None, dtype="float64"):  # fmt: skip
         self.system = get_system(system)
         if mode not in MODES:
             raise InputError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -140,7 +145,8 @@ class Simulator:
         self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt, save_dt)
         self.n_save = self.n_steps // self.save_every
         self._opts = dict(mode=mode, coriolis=coriolis, correction=self.correction,
-                          singular_tol=float(singular_tol), frenet_tol=float(frenet_tol))  # fmt: skip
+                          singular_tol=float(singular_tol), frenet_tol=float(frenet_tol),
+                          summary=summary if summary is not None else SummaryConfig())  # fmt: skip
         self.n_traces = 0  # incremented each time the rollout is traced (compiled)
         self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model"))
 
@@ -199,13 +205,14 @@ class Simulator:
         """Run the rollout(s); omitted arguments take the paper scenario's values."""
         args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
         exact = _same_values(args["plant"], args["nominal"])
-        xs, taus, diag = self._jitted(**args, in_axes=in_axes, exact_model=exact)
+        xs, taus, diag, metrics = self._jitted(**args, in_axes=in_axes, exact_model=exact)
         t = np.arange(self.n_save + 1) * self.save_every * self.dt
         if size is not None and all(a is None for a in in_axes):  # pragma: no cover
             size = None
         return Result(
             system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
-            diagnostics=jax.tree_util.tree_map(np.asarray, diag), inputs=args, batch_size=size, dt=self.dt,
+            diagnostics=jax.tree_util.tree_map(np.asarray, diag),
+            summary={k: np.asarray(v) for k, v in metrics.items()}, inputs=args, batch_size=size, dt=self.dt,
         )  # fmt: skip
 
     def signals(self, result: Result) -> dict[str, np.ndarray]:

@@ -34,7 +34,13 @@ class StepInfo:
     reference velocities; ``margin_platform``, ``margin_arm``: 1 - c l of the
     platform and of the arm's Frenet frame (+inf where the arm has none);
     ``rcond``: reciprocal condition number of K_l (nh,nh) or J (nh,h);
-    ``kl_norm``: spectral norm of K_l (nh,nh) or J (nh,h).
+    ``kl_norm``: spectral norm of K_l (nh,nh) or J (nh,h); ``errors`` (2,):
+    path-following error norms of (platform, arm): ||(l, theta~)|| and
+    ||xi_m|| (nh,nh) or ||(e_p, e_s)|| (nh,h); ``lyapunov``: the paper's
+    Lyapunov function, (34) for (nh,h), (39) for (nh,nh); ``stiffness``: an
+    upper estimate of the largest |eigenvalue| of the closed loop's fast
+    dynamics (see :func:`velocity_error_rate`), so that stiffness * dt is the
+    |lambda dt| RK4 meets.
     """
 
     tau: jax.Array
@@ -43,12 +49,46 @@ class StepInfo:
     margin_arm: jax.Array
     rcond: jax.Array
     kl_norm: jax.Array
+    errors: jax.Array
+    lyapunov: jax.Array
+    stiffness: jax.Array
 
 
 def conditioning(M):
     """(rcond, spectral norm) of a 2x2 or 3x3 matrix, in closed form."""
     lo, hi = extreme_singular_values(M)
     return lo / hi, hi
+
+
+def quadratic_root_max(a, b):
+    """max |r| over the roots of r^2 + a r + b (a, b >= 0)."""
+    disc = a**2 - 4.0 * b
+    return jnp.where(disc >= 0, 0.5 * (a + jnp.sqrt(jnp.maximum(disc, 0.0))), jnp.sqrt(jnp.abs(b)))
+
+
+def platform_rate(g):
+    """Largest |root| of the Samson loop linearised about the path: r^2 + k3 r + k2 v^2."""
+    return quadratic_root_max(g.k3, g.k2 * g.v**2)
+
+
+def velocity_error_rate(Qs, A, iterations=12):
+    """Upper estimate of the spectral radius of Q*^-1 A (the velocity-error dynamics
+    Q* Edot = -A E with A = K + C* + C_K, paper (33)).
+
+    With Q* = L L^T, Q*^-1 A is similar to M = L^-1 A L^-T, whose spectral norm
+    (>= its spectral radius, equal when M is normal, as it nearly is when K
+    dominates) comes from a few power iterations on M^T M. Cheap and free of
+    iterative eigensolvers, which are slow inside the scan.
+    """
+    L = jnp.linalg.cholesky(Qs)
+    tri = jax.scipy.linalg.solve_triangular
+    M = tri(L, tri(L, A.T, lower=True).T, lower=True)
+    MtM = M.T @ M
+    v = jnp.ones(M.shape[0], M.dtype) / jnp.sqrt(M.shape[0])
+    for _ in range(iterations):
+        w = MtM @ v
+        v = w / jnp.maximum(jnp.linalg.norm(w), jnp.finfo(M.dtype).tiny)
+    return jnp.sqrt(jnp.maximum(v @ MtM @ v, 0.0))
 
 
 class System:
@@ -129,6 +169,7 @@ class System:
         q, zeta, c = self.split(x)
         mech = self.mechanism
         zr, cdot, info, rate = self.linearized_reference(q, c, gains, nominal, task)
+        lyapunov, stiffness = info.pop("V_kin"), info.pop("kin_rate")
         if mode == "kinematic":
             zr_dot = rate(mech.G(q, nominal) @ zr, cdot)
             tau = jnp.zeros(mech.n_tau, x.dtype)
@@ -136,14 +177,19 @@ class System:
         elif mode == "dynamic":
             zr_dot = rate(mech.G(q, nominal) @ zeta, cdot)
             red_c = self.reduced(q, zeta, nominal, coriolis)
-            tau = computed_torque(red_c, zeta, zr, zr_dot, self.K_diag(gains), correction)
+            K = self.K_diag(gains)
+            tau = computed_torque(red_c, zeta, zr, zr_dot, K, correction)
             # An exact model (the same pytree passed as plant and nominal) is reduced once.
             red_p = red_c if plant is nominal else self.reduced(q, zeta, plant, coriolis)
             zeta_dot = jnp.linalg.solve(red_p.Qs, red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds)
             xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
+            E = zeta - zr
+            lyapunov = lyapunov + 0.5 * E @ red_c.Qs @ E
+            A = jnp.diag(K) + red_c.Cs + (red_c.CK if correction else 0.0)
+            stiffness = jnp.maximum(stiffness, velocity_error_rate(red_p.Qs, A))
         else:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
-        return xdot, StepInfo(tau=tau, zeta_r=zr, **info)
+        return xdot, StepInfo(tau=tau, zeta_r=zr, lyapunov=lyapunov, stiffness=stiffness, **info)
 
     def plant_rhs(self, x, tau, plant, coriolis="christoffel"):
         """Open-loop plant: xdot (n_x,) under torques ``tau`` (n_tau,); controller states frozen.

@@ -14,7 +14,7 @@ from .._pytree import frozen, static
 from ..controllers import path_acceleration, samson
 from ..models.mobile_manipulator import RTRMobileManipulator, RTRParams
 from ..paths import Line, SpatialLine, frenet
-from .base import System, conditioning
+from .base import System, conditioning, platform_rate, quadratic_root_max
 
 
 @frozen
@@ -89,7 +89,16 @@ class _NHH(System):
         e_p, J = self.arm_errors(q[3:6], s, nominal, task)
         sddot = path_acceleration(s, sdot, e_p, task.arm_path, task.s_max, task.gamma, g.Kd, g.Km, g.K2)
         rcond, norm = conditioning(J)
-        info = dict(margin_platform=fr.margin, margin_arm=jnp.inf + 0.0 * s, rcond=rcond, kl_norm=norm)
+        e_s = s - task.s_max
+        info = dict(
+            margin_platform=fr.margin, margin_arm=jnp.inf + 0.0 * s, rcond=rcond, kl_norm=norm,
+            errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(e_p @ e_p + e_s**2)]),
+            # (34) without its velocity-error term 1/2 E^T Q* E (added by the caller)
+            V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * sdot**2
+            + 0.5 * task.gamma(s) * g.Km * e_s**2 + g.K2 * e_p @ e_p,
+            # ideal arm loop: e_p dot = -J J^T e_p; s loop: roots of r^2 + Kd r + Km
+            kin_rate=jnp.maximum(platform_rate(g), jnp.maximum(norm**2, quadratic_root_max(g.Kd, g.Km))),
+        )  # fmt: skip
         return jnp.concatenate([eta_r, -J.T @ e_p]), jnp.stack([sdot, sddot]), info
 
     def signals(self, x, g, nominal, task, coriolis="christoffel"):

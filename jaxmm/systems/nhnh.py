@@ -12,7 +12,7 @@ from .._pytree import frozen
 from ..controllers import frenet_arm_control, samson
 from ..models.mobile_manipulator import PendulumMobileManipulator, PendulumParams
 from ..paths import Circle, Line, frenet
-from .base import System, conditioning
+from .base import System, conditioning, platform_rate
 
 
 @frozen
@@ -72,9 +72,14 @@ class _NHNH(System):
     def reference(self, q, c, g, nominal, task):
         fr = frenet(task.platform_path, q[:2], q[2])
         eta_r = samson(fr, g.v, g.k2, g.k3)
-        u_r, _, K_l, fa = frenet_arm_control(q[3:7], nominal, task.arm_path, g.Lambda)
+        u_r, xi_m, K_l, fa = frenet_arm_control(q[3:7], nominal, task.arm_path, g.Lambda)
         rcond, norm = conditioning(K_l)
-        info = dict(margin_platform=fr.margin, margin_arm=fa.margin, rcond=rcond, kl_norm=norm)
+        info = dict(
+            margin_platform=fr.margin, margin_arm=fa.margin, rcond=rcond, kl_norm=norm,
+            errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(xi_m @ xi_m)]),
+            V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * xi_m @ xi_m,  # (39) less 1/2 E^T Q* E
+            kin_rate=jnp.maximum(platform_rate(g), conditioning(g.Lambda)[1]),  # ideal arm: xi_m dot = -Lambda xi_m
+        )  # fmt: skip
         return jnp.concatenate([eta_r, u_r]), c, info
 
     def signals(self, x, g, nominal, task, coriolis="christoffel"):

@@ -1,0 +1,147 @@
+"""Per-rollout summaries accumulated inside the scan (memory independent of the step count).
+
+Carried alongside the state: path-following errors of the two subsystems
+(platform, arm; see ``StepInfo.errors``), their peaks and last exceedance of
+the tolerance, least-squares sums for the exponential convergence rate over
+the tail of the run, a count of steps where the paper's Lyapunov function
+increased, the largest |lambda dt| RK4 met, and the :class:`Diagnostics`.
+:func:`finalize` turns the accumulator into metrics and an outcome code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from . import diagnostics as _diag
+from ._pytree import frozen
+
+# Outcome classes (codes; words in OUTCOMES).
+CONVERGED, NOT_CONVERGED, DIVERGED, LEFT_FRENET, SINGULAR, UNRESOLVED = range(6)
+OUTCOMES = ("converged", "not converged in time", "diverged", "left Frenet validity", "singular K_l/J",
+            "numerically unresolved")  # fmt: skip
+SUBSYSTEMS = ("platform", "arm")
+
+# RK4's stability interval on the negative real axis is about [-2.785, 0]; on
+# the imaginary axis it is [-2.828i, 2.828i]. We use the smaller.
+RK4_STABILITY_BOUND = 2.78
+
+
+@dataclasses.dataclass(frozen=True)
+class SummaryConfig:
+    """Static settings of the summaries (hashable; part of the compiled configuration).
+
+    ``tol``: error norm below which a subsystem counts as converged (and above
+    which it is "not settled"); ``tail_start``: fraction of the horizon after
+    which samples enter the convergence-rate fit; ``log_floor``: errors below
+    this are round-off and left out of the fit; ``lyapunov_tol``: an increase
+    V_{n+1} - V_n > lyapunov_tol * (1 + V_n) counts as an increase;
+    ``diverge_factor``: a final error above diverge_factor * max(initial error,
+    tol) counts as diverged.
+    """
+
+    tol: float = 1e-3
+    tail_start: float = 0.5
+    log_floor: float = 1e-12
+    lyapunov_tol: float = 1e-9
+    diverge_factor: float = 10.0
+
+
+@frozen
+class Accumulator:
+    diag: _diag.Diagnostics
+    err0: jax.Array  # (2,)
+    err_final: jax.Array  # (2,)
+    err_peak: jax.Array  # (2,)
+    last_above: jax.Array  # (2,) int32, last step with error > tol (-1: never)
+    ls: jax.Array  # (5, 2): n, sum t, sum t^2, sum y, sum t y with y = log(error)
+    lyap_prev: jax.Array
+    lyap_increases: jax.Array  # int32
+    lyap_peak_increase: jax.Array  # largest V_{n+1} - V_n seen
+    max_lam_dt: jax.Array
+
+
+def init(n_tau: int, dtype) -> Accumulator:
+    z2 = jnp.zeros(2, dtype)
+    return Accumulator(
+        diag=_diag.init(n_tau, dtype), err0=z2, err_final=z2, err_peak=z2,
+        last_above=jnp.full(2, -1, jnp.int32), ls=jnp.zeros((5, 2), dtype),
+        lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
+        lyap_peak_increase=jnp.array(-jnp.inf, dtype), max_lam_dt=jnp.zeros((), dtype),
+    )  # fmt: skip
+
+
+def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, singular_tol, frenet_tol):
+    """Fold the state at step index ``step`` (time step * dt) and its StepInfo into ``acc``."""
+    err = info.errors
+    t = step * dt
+    in_fit = (t >= t_tail) & (err > cfg.log_floor) & jnp.isfinite(err)
+    y = jnp.log(jnp.where(in_fit, err, 1.0))
+    tt = jnp.where(in_fit, t - t_tail, 0.0)  # centred on the tail start: keeps the sums well scaled
+    w = in_fit.astype(err.dtype)
+    ls = acc.ls + jnp.stack([w, w * tt, w * tt**2, w * y, w * tt * y])
+    dV = info.lyapunov - acc.lyap_prev
+    increased = jnp.isfinite(dV) & (dV > cfg.lyapunov_tol * (1.0 + jnp.abs(acc.lyap_prev)))
+    return Accumulator(
+        diag=_diag.update(acc.diag, step, x, info, singular_tol=singular_tol, frenet_tol=frenet_tol),
+        err0=jnp.where(step == 0, err, acc.err0),
+        err_final=err,
+        err_peak=jnp.fmax(acc.err_peak, err),
+        last_above=jnp.where(~(err <= cfg.tol), step, acc.last_above).astype(jnp.int32),
+        ls=ls,
+        lyap_prev=info.lyapunov,
+        lyap_increases=acc.lyap_increases + increased.astype(jnp.int32),
+        lyap_peak_increase=jnp.fmax(acc.lyap_peak_increase, jnp.where(jnp.isfinite(dV), dV, -jnp.inf)),
+        max_lam_dt=jnp.fmax(acc.max_lam_dt, info.stiffness * dt),
+    )
+
+
+def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
+    """Metrics of one rollout (arrays; batched accumulators give batched metrics).
+
+    Keys: ``final_error``, ``peak_error``, ``settling_time`` (last time above
+    tol; 0 if never; the horizon if still above at the end), ``rate`` (minus the
+    least-squares slope of log error over the tail: the exponential
+    convergence rate, 1/s; NaN with fewer than 3 samples above the floor),
+    ``lyapunov_increase_fraction``, ``max_lam_dt``, ``outcome`` (code, see
+    OUTCOMES), plus the diagnostics' fields.
+    """
+    n, s1, s2, sy, sty = (acc.ls[i] for i in range(5))
+    denom = n * s2 - s1**2
+    slope = (n * sty - s1 * sy) / jnp.where(denom > 0, denom, 1.0)
+    rate = jnp.where((n >= 3) & (denom > 0), -slope, jnp.nan)
+    settled_at = jnp.where(acc.last_above < 0, 0.0, (acc.last_above + 1) * dt)
+    settling = jnp.where(acc.last_above >= n_steps, n_steps * dt, jnp.minimum(settled_at, n_steps * dt))
+    d = acc.diag
+    converged = jnp.all(acc.err_final <= cfg.tol)
+    blown = ~jnp.all(jnp.isfinite(acc.err_final)) | jnp.any(
+        acc.err_final > cfg.diverge_factor * jnp.maximum(acc.err0, cfg.tol)
+    )
+    # The class is the cause met first: the earliest flag decides (a momentary
+    # pass near a J singularity that still converges stays "converged").
+    fs = d.first_step
+    big = jnp.iinfo(jnp.int32).max
+    first = lambda bit: jnp.where(fs[bit] >= 0, fs[bit], big)  # noqa: E731
+    t_nonfinite = first(0)
+    t_frenet = jnp.minimum(first(1), first(2))
+    t_singular = jnp.where(converged, big, first(3))
+    earliest = jnp.minimum(jnp.minimum(t_nonfinite, t_frenet), t_singular)
+    flagged_outcome = jnp.where(
+        t_singular == earliest, SINGULAR, jnp.where(t_frenet == earliest, LEFT_FRENET, DIVERGED)
+    )
+    outcome = jnp.where(
+        acc.max_lam_dt > RK4_STABILITY_BOUND,
+        UNRESOLVED,
+        jnp.where(
+            earliest < big, flagged_outcome, jnp.where(converged, CONVERGED, jnp.where(blown, DIVERGED, NOT_CONVERGED))
+        ),
+    ).astype(jnp.int32)
+    return dict(
+        final_error=acc.err_final, peak_error=acc.err_peak, settling_time=settling, rate=rate,
+        lyapunov_increase_fraction=acc.lyap_increases.astype(acc.err_final.dtype) / max(n_steps, 1),
+        lyapunov_peak_increase=acc.lyap_peak_increase, max_lam_dt=acc.max_lam_dt, outcome=outcome,
+        flags=d.flags, peak_tau=d.peak_tau, max_kl_norm=d.max_kl_norm, min_rcond=d.min_rcond,
+        min_margin_platform=d.min_margin_platform, min_margin_arm=d.min_margin_arm,
+    )  # fmt: skip
