@@ -10,7 +10,11 @@ same keys the CLI's ``--set`` and (later) sweep axes use:
 - ``x0.NAME``: an initial-state entry by its name in the state layout
   (``x0.th1=0.2``, ``x0.theta=2.5``);
 - ``plant.NAME`` / ``nominal.NAME``: a plant or controller-nominal parameter;
-  ``params.NAME`` sets both (an exact model with other values).
+  ``params.NAME`` sets both (an exact model with other values);
+- ``gains.Lambda_1``, ``gains.Lambda_2``: one diagonal entry of Lambda;
+- ``init.l``, ``init.theta_err``, ``init.s``: the platform's initial pose in
+  Frenet coordinates of its path (applied after the ``x0.*`` keys; the
+  unset ones keep the values of the current x0).
 """
 
 from __future__ import annotations
@@ -23,10 +27,13 @@ import numpy as np
 
 from ._pytree import frozen, leaf_names
 from .errors import InputError
+from .paths import frenet
 from .systems import System, get_system
 
 SCENARIOS = ("paper",)
-GROUPS = ("gains", "x0", "plant", "nominal", "params")
+GROUPS = ("gains", "x0", "plant", "nominal", "params", "init")
+INIT_NAMES = ("l", "theta_err", "s")
+LAMBDA_ENTRIES = ("Lambda_1", "Lambda_2")
 
 
 @frozen
@@ -79,6 +86,19 @@ def _lambda_matrix(key, nums):
     return jnp.asarray(M)
 
 
+def _platform_from_frenet(x0, path, init):
+    """x0 with (x, y, theta) placed at Frenet coordinates (s, l, theta~) of the platform path."""
+    fr = frenet(path, jnp.asarray(x0[:2]), jnp.asarray(x0[2]))
+    s = init.get("s", float(fr.s))
+    l = init.get("l", float(fr.l))
+    th = init.get("theta_err", float(fr.theta))
+    th_r = float(path.tangent_angle(jnp.asarray(s)))
+    p = np.asarray(path.position(jnp.asarray(s))) + l * np.array([-np.sin(th_r), np.cos(th_r)])
+    out = np.array(x0, dtype=float)
+    out[:3] = [p[0], p[1], th_r + th]
+    return out
+
+
 def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
     """A copy of ``sc`` with ``overrides`` applied.
 
@@ -97,10 +117,24 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
         overrides = pairs
     x0 = np.array(sc.x0, dtype=float)
     parts = {"gains": {}, "plant": {}, "nominal": {}}
+    init, lam = {}, np.array(sc.gains.Lambda, dtype=float) if hasattr(sc.gains, "Lambda") else None
     for key, value in overrides.items():
         group, _, name = key.partition(".")
         if group not in GROUPS or not name:
             raise InputError(f"unknown key {key!r}: expected GROUP.NAME with GROUP one of {list(GROUPS)}")
+        if group == "init" or (group == "gains" and name in LAMBDA_ENTRIES and lam is not None):
+            if group == "init" and name not in INIT_NAMES:
+                raise InputError(f"unknown key {key!r}: expected init.NAME with NAME one of {list(INIT_NAMES)}")
+            nums = _numbers(key, value)
+            if len(nums) != 1:
+                raise InputError(f"{key}: expected one number, got {value!r}")
+            if group == "init":
+                init[name] = nums[0]
+            else:
+                i = LAMBDA_ENTRIES.index(name)
+                lam[i, i] = nums[0]
+                parts["gains"]["Lambda"] = jnp.asarray(lam)
+            continue
         if group == "x0":
             if name not in system.state_names:
                 raise InputError(
@@ -127,6 +161,8 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
             raise InputError(f"{key}: expected one number, got {value!r}")
         for g in ("plant", "nominal") if group == "params" else (group,):
             parts[g][name] = nums[0]
+    if init:
+        x0 = _platform_from_frenet(x0, sc.task.platform_path, init)
     return Scenario(
         x0=jnp.asarray(x0),
         gains=dataclasses.replace(sc.gains, **parts["gains"]),

@@ -57,6 +57,7 @@ class Accumulator:
     err_peak: jax.Array  # (2,)
     last_above: jax.Array  # (2,) int32, last step with error > tol (-1: never)
     ls: jax.Array  # (5, 2): n, sum t, sum t^2, sum y, sum t y with y = log(error)
+    lyap0: jax.Array  # the Lyapunov function at t = 0
     lyap_prev: jax.Array
     lyap_increases: jax.Array  # int32
     lyap_peak_increase: jax.Array  # largest V_{n+1} - V_n seen
@@ -68,7 +69,7 @@ def init(n_tau: int, dtype) -> Accumulator:
     return Accumulator(
         diag=_diag.init(n_tau, dtype), err0=z2, err_final=z2, err_peak=z2,
         last_above=jnp.full(2, -1, jnp.int32), ls=jnp.zeros((5, 2), dtype),
-        lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
+        lyap0=jnp.array(jnp.nan, dtype), lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
         lyap_peak_increase=jnp.array(-jnp.inf, dtype), max_lam_dt=jnp.zeros((), dtype),
     )  # fmt: skip
 
@@ -91,6 +92,7 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
         err_peak=jnp.fmax(acc.err_peak, err),
         last_above=jnp.where(~(err <= cfg.tol), step, acc.last_above).astype(jnp.int32),
         ls=ls,
+        lyap0=jnp.where(step == 0, info.lyapunov, acc.lyap0),
         lyap_prev=info.lyapunov,
         lyap_increases=acc.lyap_increases + increased.astype(jnp.int32),
         lyap_peak_increase=jnp.fmax(acc.lyap_peak_increase, jnp.where(jnp.isfinite(dV), dV, -jnp.inf)),
@@ -101,11 +103,12 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
 def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     """Metrics of one rollout (arrays; batched accumulators give batched metrics).
 
-    Keys: ``final_error``, ``peak_error``, ``settling_time`` (last time above
+    Keys: ``initial_error``, ``final_error``, ``peak_error`` ((2,): platform, arm), ``settling_time`` (last time above
     tol; 0 if never; the horizon if still above at the end), ``rate`` (minus the
     least-squares slope of log error over the tail: the exponential
     convergence rate, 1/s; NaN with fewer than 3 samples above the floor),
-    ``lyapunov_increase_fraction``, ``max_lam_dt``, ``outcome`` (code, see
+    ``lyapunov_increase_fraction`` (of steps), ``lyapunov_peak_increase``,
+    ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``outcome`` (code, see
     OUTCOMES), plus the diagnostics' fields.
     """
     n, s1, s2, sy, sty = (acc.ls[i] for i in range(5))
@@ -139,9 +142,9 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
         ),
     ).astype(jnp.int32)
     return dict(
-        final_error=acc.err_final, peak_error=acc.err_peak, settling_time=settling, rate=rate,
+        initial_error=acc.err0, final_error=acc.err_final, peak_error=acc.err_peak, settling_time=settling, rate=rate,
         lyapunov_increase_fraction=acc.lyap_increases.astype(acc.err_final.dtype) / max(n_steps, 1),
-        lyapunov_peak_increase=acc.lyap_peak_increase, max_lam_dt=acc.max_lam_dt, outcome=outcome,
+        lyapunov_peak_increase=acc.lyap_peak_increase, lyapunov0=acc.lyap0, max_lam_dt=acc.max_lam_dt, outcome=outcome,
         flags=d.flags, peak_tau=d.peak_tau, max_kl_norm=d.max_kl_norm, min_rcond=d.min_rcond,
         min_margin_platform=d.min_margin_platform, min_margin_arm=d.min_margin_arm,
     )  # fmt: skip

@@ -155,7 +155,7 @@ def platform_xy(view: TrajectoryView):
 def platform_l(view: TrajectoryView):
     """Platform distance error l(t) (paper Fig. 10)."""
     fig, (ax,) = _new(1)
-    _time_series(ax, view.t, view.signals["l"], "l [m]")
+    _time_series(ax, view.t, view.signals["l"], "$l$ [m]")
     ax.set_xlabel("t [s]")
     _suptitle(fig, "Mobile platform distance error $l$ (cf. paper Fig. 10)", view)
     return fig

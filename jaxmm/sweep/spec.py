@@ -1,0 +1,373 @@
+"""Sweep specifications: TOML files in ``sweeps/``, validated before any compute.
+
+Format (every key optional unless marked)::
+
+    description = "what question this sweep answers"
+
+    [sweep]
+    system = "nhnh"            # required: "nhh" or "nhnh"
+    mode = "dynamic"           # or "kinematic"
+    scenario = "paper"
+    t_final = 20.0             # seconds
+    dt = 1e-3                  # largest RK4 step; "auto" is reserved (not available yet)
+    chunk_size = 256           # rollouts per compiled batch
+    coriolis = "christoffel"   # or "alternative"
+    correction = true          # the dynamic controller adds C_K
+    dtype = "float64"          # or "float32"
+
+    [summary]                  # jaxmm.summaries.SummaryConfig fields
+    tol = 1e-3
+    tail_start = 0.5
+
+    [set]                      # fixed overrides, the CLI's --set keys
+    "gains.K1" = 50
+
+    [[axis]]                   # one grid axis per table; axes combine as a full grid
+    key = "gains.K2"           # any --set key: gains.*, x0.*, init.*, plant.*, nominal.*, params.*
+    log = [1.0, 1000.0, 13]    # exactly one of: lin = [lo, hi, n], log = [lo, hi, n], values = [...]
+    relative = false           # true: values multiply the baseline value (mismatch factors)
+
+    [montecarlo]               # optional: seeded uniform samples over a box, one "sample" dimension
+    samples = 500
+    seed = 0
+    [montecarlo.box]
+    "init.l" = [-1.0, 1.0]
+    "init.theta_err" = [-3.0, 3.0]
+
+The runs are the C-order product of the grid axes (in file order) and, last,
+the Monte-Carlo samples. Every problem raises InputError naming the file and
+the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import InputError
+from ..models.lagrange import CORIOLIS_FACTORIZATIONS
+from ..scenario import SCENARIOS, Scenario, apply_overrides, scenario
+from ..simulate import stack
+from ..summaries import SummaryConfig
+from ..systems import MODES, SYSTEMS, get_system
+
+TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
+SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype"}
+AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
+MC_KEYS = {"samples", "seed", "box"}
+SAMPLE_DIM = "sample"
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    """One grid axis: ``values`` are the coordinates (factors when ``relative``)."""
+
+    key: str
+    values: np.ndarray
+    scale: str  # "lin", "log" or "list"
+    relative: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarlo:
+    """Seeded uniform samples over a box of override keys."""
+
+    samples: int
+    seed: int
+    box: dict  # key -> (lo, hi)
+
+    def draw(self) -> dict[str, np.ndarray]:
+        """key -> (samples,) values; the same for the same seed."""
+        rng = np.random.default_rng(self.seed)
+        u = rng.random((self.samples, len(self.box)))
+        return {k: lo + (hi - lo) * u[:, j] for j, (k, (lo, hi)) in enumerate(self.box.items())}
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A validated sweep. ``text`` is the file's content, stored with the results."""
+
+    system: str
+    mode: str = "dynamic"
+    scenario: str = "paper"
+    t_final: float = 20.0
+    dt: float = 1e-3
+    chunk_size: int = 256
+    coriolis: str = "christoffel"
+    correction: bool = True
+    dtype: str = "float64"
+    summary: SummaryConfig = SummaryConfig()
+    fixed: dict = dataclasses.field(default_factory=dict)
+    axes: tuple = ()
+    montecarlo: MonteCarlo | None = None
+    description: str = ""
+    text: str = ""
+    path: str | None = None
+
+    # --- layout of the runs ------------------------------------------------------
+    @property
+    def dims(self) -> tuple[str, ...]:
+        return tuple(a.key for a in self.axes) + ((SAMPLE_DIM,) if self.montecarlo else ())
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(a.values) for a in self.axes) + ((self.montecarlo.samples,) if self.montecarlo else ())
+
+    @property
+    def n_runs(self) -> int:
+        return math.prod(self.shape)
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_runs // self.chunk_size)
+
+    def chunk_slice(self, i: int) -> slice:
+        return slice(i * self.chunk_size, min((i + 1) * self.chunk_size, self.n_runs))
+
+    def samples(self) -> dict[str, np.ndarray]:
+        return self.montecarlo.draw() if self.montecarlo else {}
+
+    def coords(self) -> dict[str, np.ndarray]:
+        """Dimension coordinates (axis values; the sample index)."""
+        out = {a.key: np.asarray(a.values) for a in self.axes}
+        if self.montecarlo:
+            out[SAMPLE_DIM] = np.arange(self.montecarlo.samples)
+        return out
+
+    def baseline(self) -> Scenario:
+        """The scenario with the fixed ``[set]`` overrides applied."""
+        return apply_overrides(scenario(self.system, self.scenario), self.system, self.fixed)
+
+    def _baseline_value(self, base: Scenario, key: str) -> float:
+        group, _, name = key.partition(".")
+        sys_ = get_system(self.system)
+        if group == "x0":
+            return float(base.x0[sys_.state_names.index(name)])
+        if group == "gains":
+            if name.startswith("Lambda_"):
+                i = int(name[-1]) - 1
+                return float(base.gains.Lambda[i, i])
+            return float(np.asarray(getattr(base.gains, name)))
+        if group in ("plant", "params"):
+            return float(getattr(base.plant, name))
+        if group == "nominal":
+            return float(getattr(base.nominal, name))
+        raise InputError(f"{self._where()}axis {key!r}: relative = true needs a gain, state or parameter key")
+
+    def overrides(self, index: int, _cache=None) -> dict[str, float]:
+        """Absolute override values of run ``index`` (flat, C order over ``dims``)."""
+        base, samples = _cache if _cache else (self.baseline(), self.samples())
+        pos = np.unravel_index(index, self.shape)
+        out = {}
+        for a, i in zip(self.axes, pos, strict=False):
+            v = float(a.values[i])
+            out[a.key] = v * self._baseline_value(base, a.key) if a.relative else v
+        if self.montecarlo:
+            for k, vals in samples.items():
+                out[k] = float(vals[pos[-1]])
+        return out
+
+    def batch(self, indices) -> dict:
+        """Batched (stacked) Simulator.run arguments for the runs ``indices``."""
+        base, samples = self.baseline(), self.samples()
+        scs = [apply_overrides(base, self.system, self.overrides(int(i), (base, samples))) for i in indices]
+        return dict(
+            x0=jnp.stack([s.x0 for s in scs]), gains=stack([s.gains for s in scs]),
+            plant=stack([s.plant for s in scs]), nominal=stack([s.nominal for s in scs]), task=base.task,
+        )  # fmt: skip
+
+    def _where(self) -> str:
+        return f"{self.path}: " if self.path else ""
+
+
+# --- parsing and validation -----------------------------------------------------------
+
+
+def _err(where, msg):
+    raise InputError(f"{where}{msg}")
+
+
+def _check_keys(where, section, table, allowed):
+    if not isinstance(table, dict):
+        _err(where, f"[{section}] must be a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        _err(where, f"unknown key {unknown[0]!r} in [{section}]; expected one of {sorted(allowed)}")
+
+
+def _number(where, name, v, *, positive=False, integer=False):
+    ok = isinstance(v, int if integer else (int, float)) and not isinstance(v, bool)
+    if not ok or (not integer and not math.isfinite(v)):
+        _err(where, f"{name} must be {'an integer' if integer else 'a finite number'}, got {v!r}")
+    if positive and v <= 0:
+        _err(where, f"{name} must be positive, got {v!r}")
+    return v
+
+
+def _choice(where, name, v, choices):
+    if v not in choices:
+        _err(where, f"{name} = {v!r}: expected one of {list(choices)}")
+    return v
+
+
+def _axis(where, i, tbl) -> Axis:
+    name = f"[[axis]] #{i + 1}"
+    _check_keys(where, f"axis #{i + 1}", tbl, AXIS_KEYS)
+    key = tbl.get("key")
+    if not isinstance(key, str) or not key:
+        _err(where, f"{name}: 'key' (a string such as \"gains.K2\") is required")
+    name = f"{name} ({key})"
+    given = [k for k in ("lin", "log", "values") if k in tbl]
+    if len(given) != 1:
+        _err(where, f"{name}: give exactly one of lin = [lo, hi, n], log = [lo, hi, n], values = [...]")
+    kind = given[0]
+    spec = tbl[kind]
+    if kind == "values":
+        if not isinstance(spec, list) or not spec:
+            _err(where, f"{name}: values must be a non-empty list of numbers, got {spec!r}")
+        vals = np.array([_number(where, f"{name} values", v) for v in spec], dtype=float)
+        scale = "list"
+    else:
+        if not isinstance(spec, list) or len(spec) != 3:
+            _err(where, f"{name}: {kind} must be [lo, hi, n], got {spec!r}")
+        lo = _number(where, f"{name} {kind}[0]", spec[0])
+        hi = _number(where, f"{name} {kind}[1]", spec[1])
+        n = _number(where, f"{name} {kind}[2] (the number of values)", spec[2], integer=True)
+        if n < 1:
+            _err(where, f"{name}: empty range, {kind} asks for {n} values")
+        if n > 1 and lo == hi:
+            _err(where, f"{name}: empty range, lo == hi == {lo} with {n} values")
+        if kind == "log":
+            if lo <= 0 or hi <= 0:
+                _err(where, f"{name}: log range needs positive bounds, got [{lo}, {hi}]")
+            vals = np.geomspace(lo, hi, n)
+        else:
+            vals = np.linspace(lo, hi, n)
+        scale = kind
+    rel = tbl.get("relative", False)
+    if not isinstance(rel, bool):
+        _err(where, f"{name}: relative must be true or false, got {rel!r}")
+    return Axis(key=key, values=vals, scale=scale, relative=rel)
+
+
+def parse_spec(text: str, path: str | None = None) -> SweepSpec:
+    """Parse and validate a sweep spec; raises InputError naming the file and key."""
+    where = f"{path}: " if path else ""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        _err(where, f"not valid TOML: {exc}")
+    _check_keys(where, "top level", doc, TOP_KEYS)
+    sw = doc.get("sweep")
+    if sw is None:
+        _err(where, "missing [sweep] table (it needs at least system = \"nhh\" or \"nhnh\")")
+    _check_keys(where, "sweep", sw, SWEEP_KEYS)
+    if "system" not in sw:
+        _err(where, "[sweep] system is required: \"nhh\" or \"nhnh\"")
+    kw = dict(system=_choice(where, "[sweep] system", sw["system"], sorted(SYSTEMS)))
+    if "mode" in sw:
+        kw["mode"] = _choice(where, "[sweep] mode", sw["mode"], MODES)
+    if "scenario" in sw:
+        kw["scenario"] = _choice(where, "[sweep] scenario", sw["scenario"], SCENARIOS)
+    if "t_final" in sw:
+        kw["t_final"] = float(_number(where, "[sweep] t_final", sw["t_final"], positive=True))
+    if "dt" in sw:
+        if sw["dt"] == "auto":
+            _err(where, "[sweep] dt = \"auto\" is not available yet; give a number of seconds")
+        kw["dt"] = float(_number(where, "[sweep] dt", sw["dt"], positive=True))
+    if "chunk_size" in sw:
+        kw["chunk_size"] = _number(where, "[sweep] chunk_size", sw["chunk_size"], positive=True, integer=True)
+    if "coriolis" in sw:
+        kw["coriolis"] = _choice(where, "[sweep] coriolis", sw["coriolis"], CORIOLIS_FACTORIZATIONS)
+    if "correction" in sw:
+        if not isinstance(sw["correction"], bool):
+            _err(where, f"[sweep] correction must be true or false, got {sw['correction']!r}")
+        kw["correction"] = sw["correction"]
+    if "dtype" in sw:
+        kw["dtype"] = _choice(where, "[sweep] dtype", sw["dtype"], ("float64", "float32"))
+
+    summ = doc.get("summary", {})
+    fields = {f.name for f in dataclasses.fields(SummaryConfig)}
+    _check_keys(where, "summary", summ, fields)
+    for k, v in summ.items():
+        _number(where, f"[summary] {k}", v, positive=(k != "tail_start"))
+    if not 0.0 <= summ.get("tail_start", 0.5) < 1.0:
+        _err(where, f"[summary] tail_start must be in [0, 1), got {summ['tail_start']!r}")
+    kw["summary"] = SummaryConfig(**{k: float(v) for k, v in summ.items()})
+
+    fixed = doc.get("set", {})
+    if not isinstance(fixed, dict):
+        _err(where, "[set] must be a table of \"KEY\" = value")
+    kw["fixed"] = dict(fixed)
+
+    axes_raw = doc.get("axis", [])
+    if not isinstance(axes_raw, list):
+        _err(where, "axes are [[axis]] tables (an array of tables)")
+    axes = tuple(_axis(where, i, t) for i, t in enumerate(axes_raw))
+    kw["axes"] = axes
+
+    mc = doc.get("montecarlo")
+    if mc is not None:
+        _check_keys(where, "montecarlo", mc, MC_KEYS)
+        n = _number(where, "[montecarlo] samples", mc.get("samples"), positive=True, integer=True)
+        seed = _number(where, "[montecarlo] seed", mc.get("seed", 0), integer=True)
+        box = mc.get("box")
+        if not isinstance(box, dict) or not box:
+            _err(where, "[montecarlo.box] must give at least one \"KEY\" = [lo, hi]")
+        clean = {}
+        for k, v in box.items():
+            if not (isinstance(v, list) and len(v) == 2):
+                _err(where, f"[montecarlo.box] {k!r}: expected [lo, hi], got {v!r}")
+            lo, hi = (float(_number(where, f"[montecarlo.box] {k!r}", x)) for x in v)
+            if not lo < hi:
+                _err(where, f"[montecarlo.box] {k!r}: empty range [{lo}, {hi}] (need lo < hi)")
+            clean[k] = (lo, hi)
+        kw["montecarlo"] = MonteCarlo(samples=n, seed=seed, box=clean)
+
+    keys = [a.key for a in axes] + (list(kw["montecarlo"].box) if mc is not None else [])
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        _err(where, f"key {dup[0]!r} is swept more than once")
+    if not keys:
+        _err(where, "nothing to sweep: give at least one [[axis]] or a [montecarlo] box")
+
+    spec = SweepSpec(description=str(doc.get("description", "")), text=text, path=path, **kw)
+    _validate_keys(spec, where)
+    return spec
+
+
+def _validate_keys(spec: SweepSpec, where: str):
+    """Every key must exist for the system: try it on the baseline (no compute)."""
+    system = get_system(spec.system)
+    try:
+        base = apply_overrides(scenario(system, spec.scenario), system, spec.fixed)
+    except InputError as exc:
+        _err(where, f"[set] {exc}")
+    for a in spec.axes:
+        try:
+            apply_overrides(base, system, {a.key: float(a.values[0])})
+            if a.relative:
+                spec._baseline_value(base, a.key)
+        except InputError as exc:
+            _err(where, f"[[axis]] {a.key!r}: {exc}")
+    if spec.montecarlo:
+        for k, (lo, _) in spec.montecarlo.box.items():
+            try:
+                apply_overrides(base, system, {k: lo})
+            except InputError as exc:
+                _err(where, f"[montecarlo.box] {k!r}: {exc}")
+
+
+def load_spec(path) -> SweepSpec:
+    """Read and validate a sweep file; InputError if it is missing or invalid."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"sweep file not found: {p}" + (" (it is a directory)" if p.is_dir() else ""))
+    return parse_spec(p.read_text(), str(p))
+
+
