@@ -291,20 +291,43 @@ def _add_simulate(sub):
         epilog="--set keys: gains.NAME (gains.Lambda takes 1, 2 or 4 numbers), x0.NAME (a state entry), "
         "plant.NAME, nominal.NAME, params.NAME (plant and nominal). Example: --set gains.K2=10 --set x0.th1=0.2",
     )
-    p.add_argument("--system", required=True, choices=sorted(SYSTEMS),
-                   help="nhh: unicycle + RTR arm, type (nh,h); nhnh: unicycle + nonholonomic 3-pendulum")
+    p.add_argument(
+        "--system",
+        required=True,
+        choices=sorted(SYSTEMS),
+        help="nhh: unicycle + RTR arm, type (nh,h); nhnh: unicycle + nonholonomic 3-pendulum",
+    )
     p.add_argument("--scenario", default="paper", choices=SCENARIOS, help="named scenario (default: paper)")
-    p.add_argument("--mode", default="dynamic", choices=MODES,
-                   help="dynamic: plant + dynamic controller; kinematic: ideal, zeta = zeta_r (default: dynamic)")
+    p.add_argument(
+        "--mode",
+        default="dynamic",
+        choices=MODES,
+        help="dynamic: plant + dynamic controller; kinematic: ideal, zeta = zeta_r (default: dynamic)",
+    )
     p.add_argument("--t-final", type=float, default=20.0, metavar="T", help="horizon in seconds (default: 20)")
-    p.add_argument("--dt", type=float, default=1e-3, metavar="DT",
-                   help="largest RK4 step in seconds; the step used divides the horizon (default: 1e-3)")
-    p.add_argument("--save-dt", type=float, default=0.01, metavar="S",
-                   help="interval of the saved trajectory in seconds (default: 0.01)")
-    p.add_argument("--coriolis", default="christoffel", choices=CORIOLIS_FACTORIZATIONS,
-                   help="Coriolis factorization (default: christoffel)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario value; repeatable")
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=1e-3,
+        metavar="DT",
+        help="largest RK4 step in seconds; the step used divides the horizon (default: 1e-3)",
+    )
+    p.add_argument(
+        "--save-dt",
+        type=float,
+        default=0.01,
+        metavar="S",
+        help="interval of the saved trajectory in seconds (default: 0.01)",
+    )
+    p.add_argument(
+        "--coriolis",
+        default="christoffel",
+        choices=CORIOLIS_FACTORIZATIONS,
+        help="Coriolis factorization (default: christoffel)",
+    )
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value; repeatable"
+    )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (created if needed)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages on stderr")
     p.set_defaults(func=cmd_simulate)  # fmt: skip
