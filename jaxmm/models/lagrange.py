@@ -91,6 +91,42 @@ def coriolis_matrix(dQ: jax.Array, qdot: jax.Array, factorization: str) -> jax.A
     raise ValueError(f"unknown Coriolis factorization {factorization!r}; expected one of {CORIOLIS_FACTORIZATIONS}")
 
 
+def christoffel_from_bodies(mech: Mechanism, q, qdot, params):
+    """(Q, C, dQ/dt) with C the Christoffel Coriolis matrix, from first derivatives of the bodies only.
+
+    Point masses: with J_k = dp_k/dq and H_k its derivative, Gamma_ijk =
+    sum m J_k . H_ij, so C = sum_k m_k J_k^T Jdot_k. Rotational terms
+    1/2 I (a . qdot)^2, whose rows a(q) need not be gradients (angular rates are
+    not integrable), contribute, with w = a . qdot, adot = (da/dq) qdot,
+    Da[k, j] = da_k/dq_j and P = Da^T qdot,
+
+        C_kj += I/2 (adot_k a_j + a_k adot_j + w (Da[k, j] - Da[j, k]) + a_k P_j - P_k a_j),
+
+    which is Gamma_ijk qdot_i written out. Then dQ/dt = C + C^T. This avoids
+    differentiating Q itself (forward over forward mode), the dominant cost of
+    the right-hand side; :func:`coriolis_matrix` from dQ/dq is the reference.
+    """
+    m = mech.masses(params)
+    jac = lambda q_: jax.jacfwd(mech.positions)(q_, params)  # noqa: E731
+    J, Jdot = jax.jvp(jac, (q,), (qdot,))  # (k, 3, n) each
+    rows = lambda q_: mech.rotations(q_, params)[1]  # noqa: E731
+    inertias, a = mech.rotations(q, params)
+    Da = jax.jacfwd(rows)(q)  # (r, n, n): Da[r, k, j] = d a_rk / d q_j
+    adot = Da @ qdot  # (r, n)
+    w = a @ qdot  # (r,)
+    P = jnp.einsum("rij,i->rj", Da, qdot)  # (r, n)
+    Q = jnp.einsum("k,kai,kaj->ij", m, J, J) + jnp.einsum("r,ri,rj->ij", inertias, a, a)
+    C_rot = 0.5 * (
+        jnp.einsum("r,rk,rj->kj", inertias, adot, a)
+        + jnp.einsum("r,rk,rj->kj", inertias, a, adot)
+        + jnp.einsum("r,r,rkj->kj", inertias, w, Da - jnp.swapaxes(Da, 1, 2))
+        + jnp.einsum("r,rk,rj->kj", inertias, a, P)
+        - jnp.einsum("r,rk,rj->kj", inertias, P, a)
+    )
+    C = jnp.einsum("k,kai,kaj->ij", m, J, Jdot) + C_rot
+    return Q, C, C + C.T
+
+
 @frozen
 class Reduced:
     """Dynamics in auxiliary velocities: Q* zetadot + C* zeta + D* = B* tau.
@@ -112,11 +148,14 @@ def reduce(mech: Mechanism, q, zeta, params, factorization: str = "christoffel")
     """The reduced model of MODEL.md section 4 at (q, zeta)."""
     G = mech.G(q, params)
     qdot = G @ zeta
-    Q_fn = lambda q_: inertia_matrix(mech, q_, params)  # noqa: E731
-    Q, dQ = Q_fn(q), jax.jacfwd(Q_fn)(q)
-    C = coriolis_matrix(dQ, qdot, factorization)
+    if factorization == "christoffel":
+        Q, C, Qdot = christoffel_from_bodies(mech, q, qdot, params)
+    else:
+        Q_fn = lambda q_: inertia_matrix(mech, q_, params)  # noqa: E731
+        Q, dQ = Q_fn(q), jax.jacfwd(Q_fn)(q)
+        C = coriolis_matrix(dQ, qdot, factorization)
+        Qdot = jnp.einsum("abc,c->ab", dQ, qdot)
     Gdot = jax.jvp(lambda q_: mech.G(q_, params), (q,), (qdot,))[1]
-    Qdot = jnp.einsum("abc,c->ab", dQ, qdot)
     Qs = G.T @ Q @ G
     Cs = G.T @ (Q @ Gdot + C @ G)
     Ds = G.T @ jax.grad(potential_energy, argnums=1)(mech, q, params)
