@@ -8,7 +8,8 @@
 ``state``, ``tau``, ``state_names``, ``tau_names`` and every error signal of
 ``Simulator.signals`` under its own name), PNG figures after the paper's
 Figs. 6-14 (:mod:`jaxmm.report.figures`) and ``run.json`` (the inputs, the
-step plan, the diagnostics and the versions; written last). Every file is
+step plan, the diagnostics, the in-scan summary with its outcome class and
+the versions; written last, so its presence marks a complete run). Every file is
 written atomically. Progress goes to stderr; the file locations and a
 one-line diagnostics summary go to stdout.
 
@@ -40,12 +41,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import __version__
-from .diagnostics import describe
+from .diagnostics import FLAG_NAMES, describe
 from .errors import InputError
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
 from .report import write_atomic, write_text_atomic
 from .scenario import SCENARIOS, apply_overrides, scenario
 from .simulate import Simulator
+from .summaries import OUTCOMES, SUBSYSTEMS
 from .systems import MODES, SYSTEMS, get_system
 
 PROG = "jaxmm"
@@ -135,7 +137,7 @@ def _diagnostics_dict(res, system) -> dict:
     d = res.diagnostics
     flags = int(d.flags)
     first = int(d.first_flag_step)
-    return {
+    out = {
         "flags": describe(flags),
         "flags_code": flags,
         "first_flag_step": first if first >= 0 else None,
@@ -147,20 +149,55 @@ def _diagnostics_dict(res, system) -> dict:
         "max_kl_norm": _number(d.max_kl_norm),
         "matrix": _COND_MATRIX.get(system.name),
     }
+    first_each = getattr(d, "first_step", None)  # per flag, in the order of FLAG_NAMES
+    if first_each is not None:
+        out["first_flag_times"] = {
+            word: _number(int(k) * res.dt)
+            for word, k in zip(FLAG_NAMES.values(), np.asarray(first_each), strict=True)
+            if int(k) >= 0
+        }
+    return out
+
+
+def _summary_dict(res) -> dict | None:
+    """The in-scan summary metrics (Result.summary), without the diagnostics' own fields.
+
+    Per-subsystem metrics ((2,) arrays) become {"platform": ..., "arm": ...};
+    the outcome code gets its word.
+    """
+    summary = getattr(res, "summary", None)
+    if not summary:
+        return None
+    skip = {f.name for f in dataclasses.fields(res.diagnostics)}
+    out = {}
+    for key, value in summary.items():
+        if key in skip:
+            continue
+        arr = np.asarray(value)
+        if arr.shape == (len(SUBSYSTEMS),):
+            out[key] = dict(zip(SUBSYSTEMS, _jsonable(arr), strict=True))
+        else:
+            out[key] = _jsonable(arr)
+    if isinstance(out.get("outcome"), int) and 0 <= out["outcome"] < len(OUTCOMES):
+        out["outcome_code"] = out["outcome"]
+        out["outcome"] = OUTCOMES[out["outcome_code"]]
+    return out
 
 
 def _fmt(v, spec=".4g"):
     return "n/a" if v is None else format(v, spec)
 
 
-def _summary_line(diag: dict, system) -> str:
-    """One line: flags, peak torques, margins, conditioning."""
+def _summary_line(diag: dict, system, summary: dict | None = None) -> str:
+    """One line: flags (and the outcome class), peak torques, margins, conditioning."""
     if diag["flags"]:
         head = "FLAGGED: " + "; ".join(diag["flags"])
         if diag["first_flag_time"] is not None:
             head += f" (first at t = {diag['first_flag_time']:.4g} s)"
     else:
         head = "no flags"
+    if summary and isinstance(summary.get("outcome"), str):
+        head += f"; outcome: {summary['outcome']}"
     peaks = ", ".join(f"{n} {_fmt(v, '.3g')}" for n, v in diag["peak_tau"].items())
     m = diag["matrix"] or "matrix"
     arm = f", arm {_fmt(diag['min_margin_arm'])}" if diag["min_margin_arm"] is not None else ""
@@ -241,6 +278,7 @@ def cmd_simulate(args, argv) -> int:
             fig_paths.append(figures.save_png(fig, out / name))
 
     diag = _diagnostics_dict(res, system)
+    summ = _summary_dict(res)
     info = {
         "command": [PROG, *argv],
         "system": system.name,
@@ -263,6 +301,7 @@ def cmd_simulate(args, argv) -> int:
         "plant": _pytree_dict(res.inputs["plant"]),
         "nominal": _pytree_dict(res.inputs["nominal"]),
         "diagnostics": diag,
+        "summary": summ,
         "files": {"trajectory": TRAJECTORY_FILE, "figures": [p.name for p in fig_paths]},
         "timings_s": progress.timings,
         "versions": _versions(),
@@ -277,7 +316,7 @@ def cmd_simulate(args, argv) -> int:
     print(f"run info:   {out / RUN_FILE}")
     for k, p in enumerate(fig_paths):
         print(f"{'figures:' if k == 0 else '':<12}{p}")
-    print(_summary_line(diag, system))
+    print(_summary_line(diag, system, summ))
     return 0
 
 

@@ -24,6 +24,7 @@ import pytest
 import jaxmm
 from jaxmm import cli
 from jaxmm.report import write_atomic
+from jaxmm.summaries import OUTCOMES
 
 T_FINAL = 0.2
 PLATFORM_FIGS = ["platform_xy.png", "platform_l.png", "platform_theta.png", "torques.png"]
@@ -55,8 +56,16 @@ def simulate_args(system, out, *extra):
 @pytest.fixture(scope="module")
 def nhh_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("nhh") / "run"  # does not exist yet: the CLI creates it
-    rc, stdout, stderr = run_cli(simulate_args("nhh", out))
-    return dict(system="nhh", out=out, rc=rc, stdout=stdout, stderr=stderr, overrides=[])
+    results, real_run = [], jaxmm.Simulator.run
+
+    def recording(self, *args, **kwargs):
+        results.append(real_run(self, *args, **kwargs))
+        return results[-1]
+
+    with pytest.MonkeyPatch.context() as mp:  # keep the Result, to replay it without recompiling
+        mp.setattr(jaxmm.Simulator, "run", recording)
+        rc, stdout, stderr = run_cli(simulate_args("nhh", out))
+    return dict(system="nhh", out=out, rc=rc, stdout=stdout, stderr=stderr, overrides=[], results=results)
 
 
 @pytest.fixture(scope="module")
@@ -171,6 +180,9 @@ def test_run_json(run):
     peaks = np.array(list(diag["peak_tau"].values()))
     assert np.all(peaks >= np.abs(tau).max(axis=0) - 1e-12)
     assert info["files"]["figures"] == FIGS[run["system"]]
+    assert info["summary"]["outcome"] in OUTCOMES
+    assert set(info["summary"]["final_error"]) == {"platform", "arm"}
+    assert f"outcome: {info['summary']['outcome']}" in run["stdout"]
 
 
 def test_figures_are_images(run):
@@ -327,9 +339,13 @@ def test_write_atomic_keeps_old_file_on_failure(tmp_path):
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's private 0o600
 
 
-def test_interrupted_figure_leaves_no_partial_file(tmp_path, monkeypatch):
+def test_interrupted_figure_leaves_no_partial_file(tmp_path, monkeypatch, nhh_run):
     """A failure while a figure is being written leaves no half-written file under a final name."""
     from jaxmm.report import figures
+
+    assert len(nhh_run["results"]) == 1
+    # Replay the nhh run's rollout (same arguments) instead of compiling another one.
+    monkeypatch.setattr(jaxmm.Simulator, "run", lambda self, **kwargs: nhh_run["results"][0])
 
     real = figures.save_png
     calls = []
@@ -345,7 +361,7 @@ def test_interrupted_figure_leaves_no_partial_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(figures, "save_png", flaky)
     out = tmp_path / "out"
-    rc, _, stderr = run_cli(simulate_args("nhnh", out, "--t-final", "0.02", "--save-dt", "0.01", "-q"))
+    rc, _, stderr = run_cli(simulate_args("nhh", out, "-q"))
     assert rc == 1 and "jaxmm: error: " in stderr and "No space left" in stderr
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["trajectory.npz", Path(calls[0]).name])  # no second figure, no run.json, no temp file
