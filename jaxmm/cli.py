@@ -3,6 +3,8 @@
     jaxmm simulate --system {nhh,nhnh} --scenario paper [--mode dynamic|kinematic]
                    [--t-final T] [--dt DT] [--save-dt S] [--coriolis christoffel|alternative]
                    [--set KEY=VALUE ...] --out DIR
+    jaxmm sweep FILE.toml --out DIR [--resume] [--no-report]
+    jaxmm report DIR
 
 ``simulate`` runs one rollout and writes, in DIR: ``trajectory.npz`` (``t``,
 ``state``, ``tau``, ``state_names``, ``tau_names`` and every error signal of
@@ -373,6 +375,66 @@ def _add_simulate(sub):
     return p
 
 
+def cmd_sweep(args, argv) -> int:
+    from .sweep import load_spec
+    from .sweep.run import run_sweep
+
+    spec = load_spec(args.file)  # validates everything before any compute
+    if args.out.exists() and not args.out.is_dir():
+        raise InputError(f"--out {args.out}: exists and is not a directory")
+    log = _Progress(args.quiet)
+    log.say(f"sweep {args.file}: {spec.n_runs} rollouts of {spec.system} ({spec.mode}) in {spec.n_chunks} chunks "
+            f"of {spec.chunk_size}, {spec.t_final:g} s at dt <= {spec.dt:g}")  # fmt: skip
+    try:
+        store = run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet)
+    except KeyboardInterrupt:
+        from .sweep.store import SweepStore
+
+        done = len(SweepStore(args.out, spec).done()) if (args.out / "spec.toml").exists() else 0
+        _error(f"interrupted: {done} of {spec.n_chunks} chunks written; continue with "
+               f"`jaxmm sweep {args.file} --out {args.out} --resume`")  # fmt: skip
+        return 130
+    print(f"results: {store.zarr_path} ({spec.n_runs} rollouts, {getattr(store, 'elapsed', 0.0):.1f} s)")
+    if not args.no_report:
+        return _render(args.out)
+    return 0
+
+
+def _render(out: Path) -> int:
+    from .report.render import render_report
+
+    info = render_report(out)
+    html = info.get("html") if isinstance(info, dict) else None
+    print(f"report: {html or out / 'report' / 'report.html'}")
+    return 0
+
+
+def cmd_report(args, argv) -> int:
+    return _render(args.dir)
+
+
+def _add_sweep(sub):
+    p = sub.add_parser(
+        "sweep",
+        help="run a sweep file (TOML) into a result store, then render its report",
+        description="Run a declarative gain / initial-condition sweep (see sweeps/*.toml) in chunks through the "
+        "batched simulator; results go to DIR/results.zarr (an xarray Dataset), the report to DIR/report/.",
+    )
+    p.add_argument("file", type=Path, metavar="FILE.toml", help="sweep specification")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
+    p.add_argument("--no-report", action="store_true", help="do not render the report at the end")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or messages on stderr")
+    p.set_defaults(func=cmd_sweep)
+    r = sub.add_parser(
+        "report",
+        help="render the report of a finished sweep",
+        description="Render DIR/report/report.html and report.md from a finished sweep in DIR.",
+    )
+    r.add_argument("dir", type=Path, metavar="DIR", help="a sweep's output directory")
+    r.set_defaults(func=cmd_report)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG,
@@ -381,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_simulate(sub)
+    _add_sweep(sub)
     return parser
 
 
