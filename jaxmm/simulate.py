@@ -152,8 +152,12 @@ class Simulator:
 
     # --- defaults and validation -----------------------------------------------
     def templates(self):
-        s = self.system
-        return dict(x0=s.paper_state(), gains=s.Gains(), plant=s.Params(), nominal=s.Params(), task=s.paper_task())
+        """The paper scenario's values (also the shape templates batching is inferred from); cached."""
+        if not hasattr(self, "_templates"):
+            s = self.system
+            t = dict(x0=s.paper_state(), gains=s.Gains(), plant=s.Params(), nominal=s.Params(), task=s.paper_task())
+            self._templates = jax.tree_util.tree_map(np.asarray, t)
+        return self._templates
 
     def prepare(self, x0=None, gains=None, plant=None, nominal=None, task=None):
         """Fill defaults (paper scenario; nominal defaults to plant), check shapes, cast dtypes.
@@ -166,7 +170,7 @@ class Simulator:
         for name in _ARGS:
             val = given[name] if given[name] is not None else tmpl[name]
             if name == "x0":
-                arr = jnp.asarray(val)
+                arr = np.asarray(val)
                 n = self.system.n_x
                 if arr.ndim not in (1, 2) or arr.shape[-1] != n:
                     raise InputError(
@@ -176,9 +180,8 @@ class Simulator:
                 size, val = (arr.shape[0] if arr.ndim == 2 else None), arr
             else:
                 size, val = _leaf_info(name, val, tmpl[name])
-            args[name] = jax.tree_util.tree_map(
-                lambda a: jnp.asarray(a, self.dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.number) else a, val
-            )
+            # NumPy, not jnp: converting on the host costs microseconds instead of a dispatch per leaf.
+            args[name] = jax.tree_util.tree_map(lambda a: np.asarray(a, self.dtype), val)
             axes.append(None if size is None else 0)
             if size is not None:
                 sizes[name] = size
@@ -236,7 +239,7 @@ def _same_values(a, b) -> bool:
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     if len(la) != len(lb):
         return False
-    return all(x.shape == y.shape and bool(jnp.all(x == y)) for x, y in zip(la, lb, strict=True))
+    return all(np.shape(x) == np.shape(y) and np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
 
 
 def stack(objs):
