@@ -1,0 +1,396 @@
+"""The sweep report: figures, ``report.md`` and one self-contained ``report.html`` from a finished sweep.
+
+:func:`render_report` reads ``DIR`` with :func:`jaxmm.sweep.store.open_results`
+and writes into ``DIR/report/``:
+
+- one PNG per figure (:mod:`jaxmm.report.maps` decides which apply: outcome
+  classes always; a region-of-attraction map with two initial-condition
+  grid axes (``x0.*``, ``init.*``); a Monte-Carlo scatter, ROA fraction with
+  its Wilson interval and the certified Lyapunov level c* with samples; a
+  convergence-rate heatmap over two gain axes (else over the first two grid
+  axes); a line plot per grid axis; the Pareto front of rate against peak
+  input), the rest is said in a "Skipped" list;
+- ``report.md``: an index of the figures, the figures as image links, the
+  tables (outcome fractions, ROA estimates, Pareto front, best gains, the
+  sweep file verbatim) and a provenance footer;
+- ``report.html``: the same document with the figures embedded as base64
+  ``data:`` URIs (no external files, no scripts).
+
+The document is built once as a list of blocks and written twice, so the two
+files always list the same figures.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import maps as M
+from . import write_atomic, write_text_atomic
+
+REPORT_DIR = "report"
+MAX_LINE_PLOTS = 6
+INDEX_BEGIN, INDEX_END = "<!-- figure-index -->", "<!-- /figure-index -->"
+
+
+@dataclasses.dataclass
+class Table:
+    header: list
+    rows: list
+    caption: str = ""
+
+
+@dataclasses.dataclass
+class Block:
+    kind: str  # "h2", "p", "figure", "table", "pre", "list"
+    content: object
+    number: int = 0  # figure number
+
+
+@dataclasses.dataclass
+class Report:
+    title: str
+    blocks: list
+    figures: list  # FigureItem, in order
+    skipped: list
+    footer: list  # (label, value)
+
+
+# --- building -----------------------------------------------------------------------------------
+def _coord_header(ds, key: str) -> str:
+    if key == M.SAMPLE:
+        return "sample #"
+    return M.axis_label(ds, key)
+
+
+def _coord_keys(coords: dict) -> list:
+    return list(coords)
+
+
+def _unit_text(ds) -> str:
+    if M.SAMPLE in ds.dims and M.grid_dims(ds):
+        return f"grid point (worst case over its {ds.sizes[M.SAMPLE]} samples)"
+    return "rollout"
+
+
+def _overview(ds) -> Table:
+    cfg = _json(ds.attrs.get("summary_config"))
+    dims = ", ".join(f"{d} ({ds.sizes[d]}, {M.axis_scale(ds, d) if d != M.SAMPLE else 'Monte-Carlo'})"
+                     for d in M.run_dims(ds))  # fmt: skip
+    rows = [
+        ["system", str(ds.attrs.get("system", "?"))],
+        ["mode", str(ds.attrs.get("mode", "?"))],
+        ["rollouts", str(int(np.asarray(ds["outcome"]).size))],
+        ["dimensions", dims],
+    ]
+    keys = M.sampled_keys(ds)
+    if keys:
+        rows.append(["sampled keys", ", ".join(keys)])
+    rows += [
+        ["horizon t_final", f"{M.fmt(ds.attrs.get('t_final', math.nan))} s"],
+        ["convergence tolerance", M.fmt(cfg.get("tol", math.nan)) if cfg else "?"],
+    ]
+    return Table(["item", "value"], rows, "What was swept.")
+
+
+def _json(text) -> dict:
+    try:
+        out = json.loads(text)
+        return out if isinstance(out, dict) else {}
+    except (TypeError, ValueError):
+        return {}
+
+
+def build(ds) -> Report:
+    """The report document of a sweep Dataset (figures drawn, nothing written)."""
+    system = str(ds.attrs.get("system", ""))
+    grid = M.grid_dims(ds)
+    if grid:
+        ds = ds.sortby(grid)  # a values = [...] list may be unsorted; maps and lines need increasing axes
+    has_mc = M.SAMPLE in ds.dims
+    k_max = M.kmax(ds) if system == "nhnh" else math.nan
+    baselines = M.baseline_values(ds)
+    names = M.outcome_names(ds)
+    blocks, figures, skipped = [], [], []
+
+    def add_fig(item):
+        figures.append(item)
+        blocks.append(Block("figure", item, len(figures)))
+
+    desc = str(ds.attrs.get("description", "")).strip()
+    blocks.append(Block("h2", "Overview"))
+    if desc:
+        blocks.append(Block("p", desc))
+    if not int(ds.attrs.get("complete", 1)):
+        blocks.append(Block("p", "Warning: this sweep is incomplete; unfinished runs carry outcome code -1."))
+    blocks.append(Block("table", _overview(ds)))
+
+    # Outcome classes
+    blocks.append(Block("h2", "Outcome classes"))
+    add_fig(M.outcome_bars(ds))
+    rows = M.outcome_fractions(ds["outcome"].values, names)
+    n_all = sum(r["count"] for r in rows)
+    blocks.append(Block("table", Table(
+        ["outcome", "rollouts", "fraction"],
+        [[r["name"], str(r["count"]), M.fmt(r["fraction"])] for r in rows] + [["total", str(n_all), M.fmt(1.0)]],
+        "Fraction of rollouts per outcome class.")))  # fmt: skip
+
+    # Region of attraction
+    blocks.append(Block("h2", "Region of attraction"))
+    ic = [d for d in grid if M.is_initial(d)]
+    if len(ic) >= 2:
+        add_fig(M.roa_grid_map(ds, ic[0], ic[1]))
+    else:
+        found = f" (found {', '.join(ic)})" if ic else ""
+        skipped.append(f"ROA grid map: needs two initial-condition grid axes (x0.*, init.*){found}")
+    if has_mc:
+        roa, notes = M.roa_rows(ds)
+        add_fig(M.roa_samples_map(ds, roa))
+        header = [_coord_header(ds, d) for d in grid] + ["converged / samples", "ROA fraction",
+                                                           "95 % Wilson interval", "c* (Lyapunov level)",
+                                                           "samples with V(0) < c*"]  # fmt: skip
+        trows = []
+        for r in roa:
+            cells = ([M.fmt(r["coords"][d]) for d in grid] if r["coords"] is not None
+                     else ["all pooled"] + [""] * (len(grid) - 1))  # fmt: skip
+            trows.append(cells + [f"{r['k']} / {r['n']}", M.fmt(r["fraction"]),
+                                  f"[{M.fmt(r['low'])}, {M.fmt(r['high'])}]", M.fmt(r["c_star"]),
+                                  str(r["n_inside"])])  # fmt: skip
+        cap = ("Monte-Carlo estimate of the region of attraction: fraction of converged samples with its 95 % Wilson "
+               "score interval; c* is the smallest Lyapunov value V(0) (paper (19)/(34)/(39)) among non-converged "
+               "samples, so every sample with V(0) < c* converged (inf: all converged).")
+        if grid:
+            cap += " One row per grid point, then all samples pooled over the grid."
+        if notes:
+            cap += " " + "; ".join(notes) + "."
+        blocks.append(Block("table", Table(header, trows, cap)))
+    else:
+        skipped.append("Monte-Carlo ROA scatter, fraction and Lyapunov level set: the sweep has no samples")
+
+    # Convergence-rate map
+    blocks.append(Block("h2", "Convergence rate"))
+    n_before = len(figures)
+    gains = [d for d in grid if M.is_gain(d)]
+    if len(gains) >= 2:
+        add_fig(M.rate_map(ds, gains[0], gains[1], k_max, baselines))
+    elif len(grid) >= 2:
+        add_fig(M.rate_map(ds, grid[0], grid[1], k_max, baselines))
+        skipped.append(f"rate map over two gain axes: the sweep has {len(gains)} gain axes; "
+                       f"the rate map is drawn over {grid[0]} x {grid[1]} instead")  # fmt: skip
+    else:
+        skipped.append(f"rate heatmap: needs two grid axes (the sweep has {len(grid)})")
+    if grid:
+        for d in grid[:MAX_LINE_PLOTS]:
+            add_fig(M.line_plot(ds, d, k_max, baselines))
+        if len(grid) > MAX_LINE_PLOTS:
+            skipped.append(f"line plots: drawn for the first {MAX_LINE_PLOTS} of {len(grid)} grid axes")
+    else:
+        skipped.append("line plots: no grid axis (only Monte-Carlo samples)")
+    if len(figures) == n_before:
+        blocks.append(Block("p", "No rate heatmap or line plot: the sweep has no grid axis (see Skipped); the "
+                                 "rates are in the tables below."))  # fmt: skip
+
+    # Pareto front and best gains (units: grid points, worst case over samples; or rollouts)
+    units = M.unit_metrics(ds)
+    coords, values = M.flatten(units, ds)
+    unit_text = _unit_text(ds)
+    conv = np.asarray(values["converged"], bool)
+    front = M.pareto_front(np.where(conv, values["rate"], np.nan), values["torque"])
+    ckeys = _coord_keys(coords)
+    kinematic = str(ds.attrs.get("mode")) == "kinematic"
+    blocks.append(Block("h2", "Pareto front: convergence rate against peak input"))
+    if kinematic:
+        skipped.append("Pareto front and peak-torque ranking: kinematic mode computes no torques")
+        blocks.append(Block("p", "Kinematic mode: velocities are imposed and no torques are computed, so there is "
+                                 "no trade-off of rate against peak input to show."))  # fmt: skip
+    elif front.size:
+        add_fig(M.pareto_plot(ds, coords, values, front, unit_text))
+        header = [_coord_header(ds, k) for k in ckeys] + ["rate [1/s]", "peak input [N m]", "settling time [s]"]
+        trows = [[M.fmt(coords[k][i]) for k in ckeys]
+                 + [M.fmt(values["rate"][i]), M.fmt(values["torque"][i]), M.fmt(values["settling"][i])]
+                 for i in front]  # fmt: skip
+        blocks.append(Block("table", Table(header, trows,
+                                           f"Non-dominated converged units (one unit: a {unit_text}), by increasing "
+                                           "peak input: rate maximised, peak input minimised.")))  # fmt: skip
+    else:
+        skipped.append("Pareto front: no converged run with a finite rate and peak input")
+        blocks.append(Block("p", "No Pareto front: no converged run with a finite rate and peak input."))
+
+    blocks.append(Block("h2", "Best gains by metric"))
+    best = M.best_rows(coords, values)
+    header = (["metric", "best value"] + [_coord_header(ds, k) for k in ckeys]
+              + ["rate [1/s]", "settling time [s]", "peak input [N m]"])  # fmt: skip
+    trows = []
+    for b in best:
+        if kinematic and b["metric"] == "min peak torque":
+            trows.append([b["metric"], "n/a (kinematic mode: no torques)"] + [""] * (len(ckeys) + 3))
+            continue
+        if b["index"] is None:
+            trows.append([b["metric"], "none converged"] + [""] * (len(ckeys) + 3))
+            continue
+        trows.append([b["metric"], f"{M.fmt(b['value'])} {b['unit']}"] + [M.fmt(b["coords"][k]) for k in ckeys]
+                     + [M.fmt(b["values"][k]) for k in ("rate", "settling", "torque")])  # fmt: skip
+    blocks.append(Block("table", Table(header, trows,
+                                       f"Best converged unit (one unit: a {unit_text}) per metric; the rate is the "
+                                       "slower subsystem's, the settling time the later one's, the peak input the "
+                                       "largest over the inputs.")))  # fmt: skip
+
+    blocks.append(Block("h2", "Sweep specification"))
+    blocks.append(Block("pre", str(ds.attrs.get("spec_toml", "(not stored)"))))
+
+    prov = _json(ds.attrs.get("provenance"))
+    footer = [(k, str(v)) for k, v in prov.items()]
+    footer += [("precision", str(ds.attrs.get("precision", "?"))), ("dt used", f"{M.fmt(ds.attrs.get('dt_used'))} s"),
+               ("t_final", f"{M.fmt(ds.attrs.get('t_final'))} s"), ("coriolis", str(ds.attrs.get("coriolis", "?"))),
+               ("correction", str(ds.attrs.get("correction", "?"))),
+               ("summary config", str(ds.attrs.get("summary_config", "?")))]  # fmt: skip
+    title = f"Sweep report: {desc}" if desc else "Sweep report"
+    return Report(title, blocks, figures, skipped, footer)
+
+
+# --- writing ------------------------------------------------------------------------------------
+def _png_bytes(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=M.DPI)
+    return buf.getvalue()
+
+
+def _md_cell(text) -> str:
+    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def _md_text(text) -> str:
+    return str(text).replace("<", "&lt;").replace(">", "&gt;")
+
+
+def _fence(text: str) -> str:
+    n = 3
+    while "`" * n in text:
+        n += 1
+    return "`" * n
+
+
+def figure_anchor(name: str) -> str:
+    """The HTML id of a figure (``fig-`` and its file name without ``.png``)."""
+    return "fig-" + M.safe_name(name.removesuffix(".png"))
+
+
+def _fig_label(block) -> str:
+    return f"Figure {block.number}: {block.content.title}"
+
+
+def to_markdown(rep: Report) -> str:
+    out = [f"# {_md_text(rep.title)}", "", "## Figures", "", INDEX_BEGIN]
+    for b in rep.blocks:
+        if b.kind == "figure":
+            out.append(f"{b.number}. [{_md_cell(_fig_label(b)).replace(']', ')')}]({b.content.name})")
+    out += [INDEX_END, ""]
+    if rep.skipped:
+        out += ["## Skipped", ""] + [f"- {_md_text(s)}" for s in rep.skipped] + [""]
+    for b in rep.blocks:
+        if b.kind == "h2":
+            out += [f"## {_md_text(b.content)}", ""]
+        elif b.kind == "p":
+            out += [_md_text(b.content), ""]
+        elif b.kind == "figure":
+            alt = _fig_label(b).replace("]", ")").replace("[", "(")
+            out += [f"![{alt}]({b.content.name})", "", f"*{_md_text(_fig_label(b))}.* {_md_text(b.content.caption)}",
+                    ""]  # fmt: skip
+        elif b.kind == "table":
+            t = b.content
+            out.append("| " + " | ".join(_md_cell(h) for h in t.header) + " |")
+            out.append("|" + "---|" * len(t.header))
+            out += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in t.rows]
+            out += ["", f"*{_md_text(t.caption)}*", ""] if t.caption else [""]
+        elif b.kind == "pre":
+            f = _fence(b.content)
+            out += [f + "toml", b.content.rstrip("\n"), f, ""]
+    out += ["---", "", "**Provenance.** " + "; ".join(f"{k}: {_md_text(v)}" for k, v in rep.footer), ""]
+    return "\n".join(out)
+
+
+CSS = """
+body { font-family: system-ui, sans-serif; max-width: 1200px; margin: 2em auto; padding: 0 1em; color: #222; }
+table { border-collapse: collapse; margin: 0.5em 0 0.2em; font-size: 0.9em; }
+th, td { border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: left; }
+th { background: #eee; }
+figure { margin: 1.5em 0; }
+figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption, .caption { font-size: 0.9em; color: #444; margin-bottom: 1em; }
+pre { background: #f6f6f6; padding: 0.8em; overflow-x: auto; }
+footer { margin-top: 3em; border-top: 1px solid #bbb; font-size: 0.85em; color: #555; }
+"""
+
+
+def to_html(rep: Report, png: dict) -> str:
+    e = html.escape
+    out = ["<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">', f"<title>{e(rep.title)}</title>",
+           f"<style>{CSS}</style>", "</head>", "<body>", f"<h1>{e(rep.title)}</h1>",
+           '<nav id="figure-index">', "<h2>Figures</h2>", "<ol>"]  # fmt: skip
+    for b in rep.blocks:
+        if b.kind == "figure":
+            out.append(f'<li><a href="#{e(figure_anchor(b.content.name))}">{e(_fig_label(b))}</a></li>')
+    out += ["</ol>", "</nav>"]
+    if rep.skipped:
+        out += ['<section id="skipped">', "<h2>Skipped</h2>", "<ul>"]
+        out += [f"<li>{e(s)}</li>" for s in rep.skipped]
+        out += ["</ul>", "</section>"]
+    for b in rep.blocks:
+        if b.kind == "h2":
+            out.append(f"<h2>{e(b.content)}</h2>")
+        elif b.kind == "p":
+            out.append(f"<p>{e(b.content)}</p>")
+        elif b.kind == "figure":
+            item = b.content
+            data = base64.b64encode(png[item.name]).decode("ascii")
+            out += [f'<figure id="{e(figure_anchor(item.name))}">',
+                    f'<img src="data:image/png;base64,{data}" alt="{e(_fig_label(b))}">',
+                    f"<figcaption><b>{e(_fig_label(b))}.</b> {e(item.caption)}</figcaption>", "</figure>"]  # fmt: skip
+        elif b.kind == "table":
+            t = b.content
+            out += ["<table>", "<thead>", "<tr>" + "".join(f"<th>{e(str(h))}</th>" for h in t.header) + "</tr>",
+                    "</thead>", "<tbody>"]  # fmt: skip
+            out += ["<tr>" + "".join(f"<td>{e(str(c))}</td>" for c in row) + "</tr>" for row in t.rows]
+            out += ["</tbody>", "</table>"]
+            if t.caption:
+                out.append(f'<p class="caption">{e(t.caption)}</p>')
+        elif b.kind == "pre":
+            out.append(f"<pre><code>{e(b.content)}</code></pre>")
+    out += ["<footer>", "<h2>Provenance</h2>", "<table>", "<tbody>"]
+    out += [f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in rep.footer]
+    out += ["</tbody>", "</table>", "</footer>", "</body>", "</html>", ""]
+    return "\n".join(out)
+
+
+def render_report(out_dir) -> dict:
+    """Write the report of the finished sweep in ``out_dir`` into ``out_dir/report/``.
+
+    Returns ``dict(report_dir, html, markdown, figures=[dict(name, title, path)], skipped=[str])``.
+    Raises :class:`jaxmm.errors.InputError` when ``out_dir`` holds no complete sweep.
+    """
+    from ..sweep.store import open_results
+
+    ds = open_results(out_dir)
+    rep_dir = Path(out_dir) / REPORT_DIR
+    rep_dir.mkdir(parents=True, exist_ok=True)
+    rep = build(ds)
+    png = {}
+    figures = []
+    for item in rep.figures:
+        data = _png_bytes(item.fig)
+        png[item.name] = data
+        path = write_atomic(rep_dir / item.name, lambda f, data=data: f.write(data))
+        figures.append(dict(name=item.name, title=item.title, path=str(path)))
+    md = write_text_atomic(rep_dir / "report.md", to_markdown(rep))
+    page = write_text_atomic(rep_dir / "report.html", to_html(rep, png))
+    return dict(report_dir=str(rep_dir), html=str(page), markdown=str(md), figures=figures, skipped=list(rep.skipped))
+
+
+__all__ = ["render_report", "build", "to_markdown", "to_html", "figure_anchor"]

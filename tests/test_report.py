@@ -1,0 +1,418 @@
+"""The sweep report: its numbers on hand-made Datasets, and the files on one tiny real sweep."""
+
+import base64
+import html.parser
+import itertools
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from jaxmm.report import maps as M
+from jaxmm.report import render as R
+
+OUTCOMES = ["converged", "not converged in time", "diverged", "left Frenet validity", "singular K_l/J",
+            "numerically unresolved"]  # fmt: skip
+TAU = {"nhnh": ["tau_R", "tau_L", "tau_1", "tau_w"], "nhh": ["tau_R", "tau_L", "tau_1", "f_2", "tau_3"]}
+
+
+def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
+    """A Dataset laid out like jaxmm.sweep.store.open_results (random metrics, no simulation).
+
+    ``grid``: {key: (values, scale)}; ``samples``: {key: values along "sample"}.
+    """
+    grid = grid or {}
+    rng = np.random.default_rng(seed)
+    dims = list(grid) + (["sample"] if samples else [])
+    n_s = len(next(iter(samples.values()))) if samples else 0
+    shape = tuple(len(v) for v, _ in grid.values()) + ((n_s,) if samples else ())
+    tau = TAU[system]
+    sub = lambda: ((*dims, "subsystem"), rng.random((*shape, 2)))
+    outcome = np.where(rng.random(shape) < p_converged, 0, rng.integers(1, 6, shape)).astype(np.int32)
+    data = dict(
+        initial_error=sub(), final_error=sub(), peak_error=sub(), settling_time=sub(),
+        rate=((*dims, "subsystem"), rng.uniform(-0.5, 3.0, (*shape, 2))),
+        outcome=(dims, outcome), flags=(dims, np.zeros(shape, np.int32)),
+        lyapunov_increase_fraction=(dims, rng.random(shape)), lyapunov_peak_increase=(dims, rng.random(shape)),
+        lyapunov0=(dims, rng.uniform(0, 10, shape)), max_lam_dt=(dims, rng.random(shape)),
+        max_kl_norm=(dims, rng.uniform(1, 4, shape)), min_rcond=(dims, rng.random(shape)),
+        min_margin_platform=(dims, rng.random(shape)), min_margin_arm=(dims, rng.random(shape)),
+        peak_tau=((*dims, "tau"), rng.uniform(1, 100, (*shape, len(tau)))),
+    )  # fmt: skip
+    coords = {k: np.asarray(v, float) for k, (v, _) in grid.items()}
+    coords.update(subsystem=["platform", "arm"], tau=tau)
+    if samples:
+        coords["sample"] = np.arange(n_s)
+        coords.update({k: ("sample", np.asarray(v, float)) for k, v in samples.items()})
+    attrs = dict(spec_toml=f'description = "synthetic"\n[sweep]\nsystem = "{system}"\n', description="synthetic",
+                 system=system, mode="dynamic", t_final=1.0, dt_used=1e-3, precision="float64",
+                 coriolis="christoffel", correction=1, outcome_names=json.dumps(OUTCOMES),
+                 summary_config=json.dumps(dict(tol=1e-3)), provenance=json.dumps(dict(jaxmm="0", git_revision="x")),
+                 complete=1)  # fmt: skip
+    ds = xr.Dataset(data, coords=coords, attrs=attrs)
+    for k, (_, scale) in grid.items():
+        ds[k].attrs.update(scale=scale, relative=0)
+    return ds
+
+
+# --- numbers ------------------------------------------------------------------------------------
+def brute_front(rate, torque):
+    ok = [i for i in range(len(rate)) if np.isfinite(rate[i]) and np.isfinite(torque[i])]
+    out = set()
+    for i in ok:
+        dominated = any(rate[j] >= rate[i] and torque[j] <= torque[i] and (rate[j] > rate[i] or torque[j] < torque[i])
+                        for j in ok)  # fmt: skip
+        if not dominated:
+            out.add(i)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_pareto_front_is_the_brute_force_non_dominated_set(seed):
+    rng = np.random.default_rng(seed)
+    n = 60
+    rate = np.round(rng.uniform(0, 3, n), 1)  # coarse values: ties and exact duplicates
+    torque = np.round(rng.uniform(0, 50, n) / 5) * 5
+    rate[rng.random(n) < 0.1] = np.nan
+    torque[rng.random(n) < 0.05] = np.inf
+    front = M.pareto_front(rate, torque)
+    assert set(front.tolist()) == brute_front(rate, torque)
+    assert len(front) == len(set(front.tolist()))
+    assert np.all(np.diff(torque[front]) >= 0)  # ordered by torque
+    assert np.all(np.diff(rate[front]) >= 0)  # and so by rate
+
+
+def test_pareto_front_hand_case():
+    rate = np.array([1.0, 2.0, 2.0, 0.5, 3.0, 3.0, np.nan])
+    torque = np.array([1.0, 2.0, 5.0, 0.5, 4.0, 4.0, 0.1])
+    assert set(M.pareto_front(rate, torque).tolist()) == {0, 1, 3, 4, 5}
+
+
+def test_wilson_interval_matches_hand_computation():
+    k, n, z = 7, 20, 1.959963984540054
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    lo, hi = M.wilson_interval(k, n)
+    assert lo == pytest.approx(centre - half, abs=1e-12) and hi == pytest.approx(centre + half, abs=1e-12)
+    assert (lo, hi) == pytest.approx((0.18119182410108206, 0.5671457233147638), abs=1e-12)
+    lo0, hi0 = M.wilson_interval(0, 10)
+    assert lo0 == pytest.approx(0.0, abs=1e-12) and hi0 == pytest.approx(z * z / (10 + z * z), rel=1e-12)
+    assert all(math.isnan(v) for v in M.wilson_interval(0, 0))
+
+
+def test_lyapunov_level_set_on_hand_made_data():
+    v0 = np.array([1.0, 2.0, 3.0, 4.0, 5.0, np.nan, 2.5])
+    conv = np.array([True, True, False, True, False, False, True])
+    c_star, inside = M.lyapunov_level(v0, conv)
+    assert c_star == 3.0 and inside == 3  # V0 = 1, 2, 2.5 (all converged); the NaN sample takes no part
+    assert M.lyapunov_level(v0, np.ones(7, bool)) == (math.inf, 6)
+    assert M.lyapunov_level([4.0, 1.0], [True, False]) == (1.0, 0)
+
+
+def test_roa_rows_per_grid_point_and_pooled():
+    ds = synth({"gains.k3": ([0.5, 1.0], "list")}, {"init.l": np.linspace(-1, 1, 5)})
+    ds["outcome"][:] = np.array([[0, 0, 1, 0, 0], [0, 0, 0, 0, 0]], np.int32)
+    ds["lyapunov0"][:] = np.array([[1.0, 2.0, 3.0, 4.0, 0.5], [1, 2, 3, 4, 5]])
+    rows, _ = M.roa_rows(ds)
+    assert len(rows) == 3 and rows[-1]["coords"] is None
+    a, b, pooled = rows
+    assert (a["k"], a["n"], a["c_star"], a["n_inside"]) == (4, 5, 3.0, 3)
+    assert (b["k"], b["n"], b["c_star"], b["n_inside"]) == (5, 5, math.inf, 5)
+    assert (pooled["k"], pooled["n"]) == (9, 10)
+    assert (a["low"], a["high"]) == pytest.approx(M.wilson_interval(4, 5))
+    assert M.roa_rows(synth({"gains.k3": ([1.0], "list")}))[0] == []
+
+
+def test_outcome_fractions_sum_to_one_and_match_counts():
+    ds = synth({"x0.th1": (np.linspace(-1, 1, 7), "lin"), "x0.th2": (np.linspace(0, 2, 5), "lin")}, seed=3)
+    codes = ds["outcome"].values.copy()
+    codes[0, 0] = -1  # an unknown code is counted, not dropped
+    rows = M.outcome_fractions(codes, OUTCOMES)
+    assert [r["name"] for r in rows[:6]] == OUTCOMES and rows[-1]["name"] == "unknown (code -1)"
+    assert sum(r["fraction"] for r in rows) == pytest.approx(1.0)
+    assert sum(r["count"] for r in rows) == codes.size
+    for r in rows:
+        assert r["count"] == np.sum(codes == r["code"])
+        assert r["fraction"] == pytest.approx(r["count"] / codes.size)
+
+
+def test_best_rows_pick_the_known_best_converged_run():
+    ds = synth({"gains.K2": ([1.0, 10.0, 100.0], "log"), "gains.k3": ([0.3, 1.0, 3.0], "list")})
+    ds["outcome"][:] = 0
+    ds["outcome"][0, 0] = 2  # this run has the best numbers but did not converge
+    rate = np.full((3, 3, 2), 1.0)
+    rate[0, 0] = 50.0
+    rate[2, 1] = [9.0, 7.0]  # slower subsystem: 7
+    rate[1, 2] = [np.nan, 6.0]  # NaN subsystem (below the fit floor) is ignored: 6
+    ds["rate"][:] = rate
+    settle = np.full((3, 3, 2), 5.0)
+    settle[0, 0] = 0.01
+    settle[0, 2] = [0.5, 0.7]  # later subsystem: 0.7
+    ds["settling_time"][:] = settle
+    tau = np.full((3, 3, 4), 10.0)
+    tau[0, 0] = 0.1
+    tau[1, 0] = [2.0, 3.0, 1.0, 0.5]  # max over tau: 3
+    ds["peak_tau"][:] = tau
+    coords, values = M.flatten(M.unit_metrics(ds), ds)
+    best = {b["metric"]: b for b in M.best_rows(coords, values)}
+    r, s, t = best["max convergence rate"], best["min settling time"], best["min peak torque"]
+    assert r["value"] == 7.0 and r["coords"] == {"gains.K2": 100.0, "gains.k3": 1.0}
+    assert s["value"] == 0.7 and s["coords"] == {"gains.K2": 1.0, "gains.k3": 3.0}
+    assert t["value"] == 3.0 and t["coords"] == {"gains.K2": 10.0, "gains.k3": 0.3}
+    ds["outcome"][:] = 1
+    coords, values = M.flatten(M.unit_metrics(ds), ds)
+    assert all(b["index"] is None for b in M.best_rows(coords, values))
+
+
+def test_best_rows_with_samples_rank_grid_points_by_their_worst_sample():
+    ds = synth({"gains.K2": ([1.0, 10.0], "log")}, {"init.l": [0.1, 0.2, 0.3]})
+    ds["outcome"][:] = 0
+    ds["rate"][:] = np.array([[5.0, 5.0, 0.1], [1.0, 1.0, 1.0]])[..., None]
+    coords, values = M.flatten(M.unit_metrics(ds), ds)
+    assert list(coords) == ["gains.K2"] and values["rate"].tolist() == [0.1, 1.0]
+    best = M.best_rows(coords, values)[0]
+    assert best["coords"] == {"gains.K2": 10.0} and best["value"] == 1.0
+    # pure Monte-Carlo: one unit per sample, with the sampled values as coordinates
+    mc = synth(None, {"init.l": [0.1, 0.2, 0.3]})
+    mc["outcome"][:] = 0
+    mc["rate"][:] = np.array([1.0, 4.0, 2.0])[:, None]
+    coords, values = M.flatten(M.unit_metrics(mc), mc)
+    best = M.best_rows(coords, values)[0]
+    assert best["coords"] == {"sample": 1, "init.l": 0.2}
+
+
+def test_theoretical_boundaries():
+    assert M.boundaries("gains.k3", "nhh")[0][0] == 0.5
+    assert M.boundaries("gains.K1", "nhnh")[0][0] == 0.5
+    assert M.boundaries("gains.K1", "nhnh", "kinematic") == []
+    assert M.boundaries("gains.Lambda_2", "nhnh")[0][0] == 0.5
+    (v, label), = M.boundaries("gains.K2", "nhnh", k_max=4.0)
+    assert v == 8.0 and "empirical Kmax" in label
+    assert M.boundaries("gains.K2", "nhh", k_max=4.0) == []  # Theorem 1 has no K2 condition
+    assert M.boundaries("gains.K2", "nhnh") == []  # no Kmax known
+    assert M.boundaries("init.l", "nhnh") == []
+    assert M.boundaries("gains.k3", "nhnh", baseline=2.0)[0][0] == 0.25  # relative axis: a factor of the baseline
+
+
+# --- layouts: draw what applies, never crash ------------------------------------------------------
+def _render(ds):
+    rep = R.build(ds)
+    png = {f.name: R._png_bytes(f.fig) for f in rep.figures}
+    return rep, R.to_html(rep, png), R.to_markdown(rep)
+
+
+def test_single_axis_sweep():
+    rep, page, md = _render(synth({"gains.k3": (np.geomspace(0.1, 10, 6), "log")}, system="nhh"))
+    assert [f.name for f in rep.figures] == ["outcomes.png", "line_gains_k3.png", "pareto.png"]
+    text = " ".join(rep.skipped)
+    assert "ROA grid map" in text and "Monte-Carlo" in text and "rate heatmap" in text
+    assert "k3 = 1/2" in rep.figures[1].caption or "k3 = 1/2" in _labels(rep.figures[1].fig)
+
+
+def _labels(fig):
+    return " ".join(t.get_text() for leg in fig.legends for t in leg.get_texts())
+
+
+def test_pure_monte_carlo_sweep_with_one_key():
+    rep, page, md = _render(synth(None, {"init.theta_err": np.linspace(-3, 3, 30)}))
+    assert [f.name for f in rep.figures] == ["outcomes.png", "roa_samples.png", "pareto.png"]
+    assert "line plots" in " ".join(rep.skipped)
+    assert "95 % Wilson interval" in rep.figures[1].caption
+
+
+def test_three_grid_axes_facet_and_say_so():
+    ds = synth({"x0.th1": (np.linspace(-1, 1, 4), "lin"), "x0.th2": (np.linspace(0.2, 2, 3), "lin"),
+                "gains.k3": (np.linspace(0.1, 3, 8), "lin")}, {"gains.K2": [1.0, 50.0]})  # fmt: skip
+    rep, page, md = _render(ds)
+    names = [f.name for f in rep.figures]
+    assert names[:4] == ["outcomes.png", "roa_map.png", "roa_samples.png", "rate_map.png"]
+    assert {"line_x0_th1.png", "line_x0_th2.png", "line_gains_k3.png"} <= set(names)
+    roa = rep.figures[1]
+    assert "first 6 of 8 values of gains.k3" in roa.caption
+    assert len([a for a in roa.fig.axes if a.get_visible()]) == 6
+    rate = rep.figures[3]  # only one gain grid axis: drawn over the first two grid axes, and said so
+    assert "x0.th1 x x0.th2" in rate.title and "gain axes" in " ".join(rep.skipped)
+    samples = rep.figures[2]
+    assert "gains.K2" in samples.fig.axes[0].get_xlabel()  # the sampled keys span the scatter
+    assert "x0.th2 fixed at its first value" in samples.caption
+
+
+def test_unsorted_and_single_valued_axes():
+    ds = synth({"gains.K1": ([3.0, 1.0, 0.3], "list"), "init.l": ([0.0], "lin")}, system="nhh")
+    ds["outcome"][:] = 0
+    ds["rate"][:] = np.array([3.0, 1.0, 0.3])[:, None, None]
+    rep, page, md = _render(ds)
+    assert [f.name for f in rep.figures][:3] == ["outcomes.png", "rate_map.png", "line_gains_K1.png"]
+    line = rep.figures[2].fig.axes[0].get_lines()[0]
+    assert line.get_xdata().tolist() == [0.3, 1.0, 3.0] and line.get_ydata().tolist() == [0.3, 1.0, 3.0]
+
+
+def test_rate_map_draws_the_empirical_kmax_boundary():
+    ds = synth({"gains.K2": (np.geomspace(1, 1000, 5), "log"), "gains.k3": (np.array([0.3, 1.0, 3.0]), "list")})
+    ds["max_kl_norm"][:] = 2.0
+    ds["outcome"][:] = 0
+    ds["max_kl_norm"][0, 0] = 6.0  # Kmax = 6: K2 = 18
+    ds["outcome"][1, 1] = 5
+    ds["max_kl_norm"][1, 1] = 50.0  # a numerically unresolved run's K_l takes no part
+    item = M.rate_map(ds, "gains.K2", "gains.k3", M.kmax(ds), {})
+    ax = item.fig.axes[0]
+    assert ax.get_xscale() == "log" and ax.get_yscale() == "log"  # list of positives over a factor 10
+    xs = [ln.get_xdata()[0] for ln in ax.get_lines() if len(set(ln.get_xdata())) == 1]
+    ys = [ln.get_ydata()[0] for ln in ax.get_lines() if len(set(ln.get_ydata())) == 1]
+    assert 18.0 in xs and 0.5 in ys
+    assert "empirical Kmax = 6" in _labels(item.fig)
+
+
+def test_relative_axis_boundary_is_a_factor_of_the_baseline():
+    ds = synth({"gains.k3": ([0.25, 1.0, 4.0], "list"), "gains.K1": ([0.001, 1.0], "list")})
+    ds["gains.k3"].attrs["relative"] = 1
+    ds["gains.K1"].attrs["relative"] = 1
+    ds.attrs["spec_toml"] = (
+        '[sweep]\nsystem = "nhnh"\n[set]\n"gains.k3" = 2.0\n'
+        '[[axis]]\nkey = "gains.k3"\nvalues = [0.25, 1.0, 4.0]\nrelative = true\n'
+        '[[axis]]\nkey = "gains.K1"\nvalues = [0.001, 1.0]\nrelative = true\n'
+    )
+    base = M.baseline_values(ds)
+    assert base == {"gains.k3": 2.0, "gains.K1": 100.0}  # [set] k3 = 2; K1: the paper's 100
+    (v, label), = M.axis_boundaries(ds, "gains.k3", math.nan, base)[0]
+    assert v == 0.25 and "factor of the baseline 2" in label
+    assert M.axis_boundaries(ds, "gains.K1", math.nan, base)[0][0][0] == pytest.approx(0.005)
+    bounds, notes = M.axis_boundaries(ds, "gains.k3", math.nan, {})  # baseline unknown: say so, draw nothing
+    assert bounds == [] and "baseline is unknown" in notes[0]
+
+
+def test_kinematic_sweep_has_no_torque_ranking():
+    ds = synth({"gains.k3": ([0.3, 1.0, 3.0], "list"), "gains.Lambda_1": ([0.2, 1.0, 5.0], "log")})
+    ds.attrs["mode"] = "kinematic"
+    ds["peak_tau"][:] = 0.0
+    ds["outcome"][:] = 0
+    rep = R.build(ds)
+    assert "pareto.png" not in [f.name for f in rep.figures]
+    assert "kinematic" in " ".join(rep.skipped)
+    best = next(b.content for b in rep.blocks if b.kind == "table" and b.content.header[0] == "metric")
+    assert best.rows[2][1].startswith("n/a") and best.rows[0][1] != "none converged"
+
+
+# --- one tiny real sweep --------------------------------------------------------------------------
+SPEC = """description = "report test: tiny gain map with Monte-Carlo offsets"
+[sweep]
+system = "nhnh"
+t_final = 0.3
+chunk_size = 8
+[summary]
+tol = 2.0
+[[axis]]
+key = "gains.K2"
+log = [1.0, 100.0, 2]
+[[axis]]
+key = "gains.k3"
+values = [0.3, 1.0]
+[montecarlo]
+samples = 2
+[montecarlo.box]
+"init.l" = [-0.5, 0.5]
+"""
+
+
+@pytest.fixture(scope="module")
+def real_report(tmp_path_factory):
+    from jaxmm.sweep import parse_spec
+    from jaxmm.sweep.run import run_sweep
+
+    out = tmp_path_factory.mktemp("sweep") / "out"
+    run_sweep(parse_spec(SPEC, "report_test.toml"), out, progress=False)
+    return out, R.render_report(out)
+
+
+VOID = {"meta", "img", "br", "hr", "link", "input", "col", "area", "base", "wbr", "source"}
+
+
+class StrictParser(html.parser.HTMLParser):
+    """Balanced tags, and what the checks need: images, figure ids, the figure index's links."""
+
+    def __init__(self):
+        super().__init__()
+        self.stack, self.errors, self.imgs, self.figure_ids, self.index = [], [], [], [], []
+        self.in_index = False
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.imgs.append(a.get("src", ""))
+        if tag == "figure":
+            self.figure_ids.append(a.get("id"))
+        if tag == "nav" and a.get("id") == "figure-index":
+            self.in_index = True
+        if tag == "a" and self.in_index:
+            self.index.append(a.get("href"))
+        if tag not in VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        if tag in VOID:
+            return
+        if not self.stack or self.stack[-1] != tag:
+            self.errors.append(f"unexpected </{tag}> (open: {self.stack[-3:]})")
+            return
+        self.stack.pop()
+        if tag == "nav":
+            self.in_index = False
+
+
+def test_real_sweep_report_html(real_report):
+    out, res = real_report
+    rep = out / "report"
+    page = (rep / "report.html").read_text()
+    p = StrictParser()
+    p.feed(page)
+    p.close()
+    assert not p.errors and p.stack == []
+    assert res["figures"] and len(p.imgs) == len(res["figures"])
+    for src in p.imgs:
+        assert src.startswith("data:image/png;base64,")
+        assert base64.b64decode(src.split(",", 1)[1], validate=True)[:8] == b"\x89PNG\r\n\x1a\n"
+    ids = [R.figure_anchor(f["name"]) for f in res["figures"]]
+    assert len(set(ids)) == len(ids)
+    assert p.index == [f"#{i}" for i in ids]  # the index lists every figure, and no more
+    assert p.figure_ids == ids
+    assert not re.search(r"""(src|href)=["'](?!data:|#)""", page)  # self-contained
+    for must in ("Pareto", "Best gains", "Wilson", "gains.K2", "git_revision", "dt used", 'log = [1.0, 100.0, 2]'):
+        assert must in page
+
+
+def test_real_sweep_report_markdown(real_report):
+    out, res = real_report
+    rep = out / "report"
+    md = (rep / "report.md").read_text()
+    head, _, rest = md.partition(R.INDEX_BEGIN)
+    index, _, body = rest.partition(R.INDEX_END)
+    listed = re.findall(r"\]\(([^)]+)\)", index)
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", body)
+    assert listed == images == [f["name"] for f in res["figures"]]
+    assert {"outcomes.png", "roa_samples.png", "rate_map.png", "pareto.png"} <= set(listed)
+    for name in images:
+        assert (rep / name).is_file() and (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert SPEC.strip() in md  # the sweep file verbatim
+    for f in res["figures"]:
+        assert f["path"] == str(rep / f["name"])
+
+
+def test_tables_of_the_real_report_agree_with_the_data(real_report):
+    from jaxmm.sweep.store import open_results
+
+    out, _ = real_report
+    ds = open_results(out)
+    rep = R.build(ds)
+    tables = {b.content.caption.split(":")[0].split(".")[0]: b.content for b in rep.blocks if b.kind == "table"}
+    outcome_table = tables["Fraction of rollouts per outcome class"]
+    assert sum(int(r[1]) for r in outcome_table.rows[:-1]) == ds["outcome"].size == 8
+    coords, values = M.flatten(M.unit_metrics(ds), ds)
+    front = M.pareto_front(np.where(values["converged"], values["rate"], np.nan), values["torque"])
+    pareto = next(t for t in tables.values() if t.caption.startswith("Non-dominated"))
+    assert len(pareto.rows) == len(front) > 0
+    cells = list(itertools.chain.from_iterable(pareto.rows))
+    assert M.fmt(values["rate"][front[0]]) in cells
