@@ -1,4 +1,4 @@
-# Quick start: `make run` (paper scenarios, figures) and `make test` (the test suite).
+# Quick start: `make run` (paper scenarios, figures, the quickstart sweep) and `make test` (the test suite).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -17,7 +17,10 @@ $(VENV)/.installed: pyproject.toml $(BIN)/activate
 run: $(VENV)/.installed
 	$(BIN)/jaxmm simulate --system nhh --scenario paper --t-final 20 --out $(OUT)/paper_nhh
 	$(BIN)/jaxmm simulate --system nhnh --scenario paper --t-final 20 --out $(OUT)/paper_nhnh
+	rm -rf $(OUT)/quickstart
+	$(BIN)/jaxmm sweep sweeps/quickstart.toml --out $(OUT)/quickstart
 	@echo "Figures: $(OUT)/paper_nhh/*.png and $(OUT)/paper_nhnh/*.png"
+	@echo "Quickstart sweep report: $(OUT)/quickstart/report/report.html"
 
 test: $(VENV)/.installed
 	$(BIN)/ruff check jaxmm tests
