@@ -101,9 +101,9 @@ class ParametricCurve:
     depend on the parametrisation. Tangent angle and signed curvature come from
     forward-mode autodiff of ``fn``. The projection is global then local: the
     nearest of ``n_grid`` samples, then ``newton_steps`` Newton iterations on
-    (P(sigma) - p) . P'(sigma) = 0, clipped to [lo, hi]; its derivative with
-    respect to ``p`` is the implicit-function one (exact at the converged
-    projection), not the derivative of the iteration.
+    (P(sigma) - p) . P'(sigma) = 0, clipped to [lo, hi]; its derivatives with
+    respect to ``p`` (of every order) are the implicit-function ones (exact at
+    the converged projection), not derivatives of the iteration.
     """
 
     fn: Callable = static()
@@ -128,24 +128,34 @@ class ParametricCurve:
         p1, p2 = self._derivs(s)
         return (p1[0] * p2[1] - p1[1] * p2[0]) / jnp.sum(p1**2) ** 1.5
 
-    def _residual(self, s, p):
-        p1, p2 = self._derivs(s)
-        e = self.fn(s) - p
-        return e @ p1, p1 @ p1 + e @ p2
-
     def project(self, p):
-        p0 = jax.lax.stop_gradient(p)
-        grid = jnp.linspace(self.lo, self.hi, self.n_grid, dtype=p.dtype)
-        dist = jnp.sum((jax.vmap(self.fn)(grid) - p0) ** 2, axis=-1)
-        s = grid[jnp.argmin(dist)]
-        for _ in range(self.newton_steps):
-            g, dg = self._residual(s, p0)
-            s = jnp.clip(s - g / jnp.where(dg > 0, dg, 1.0), self.lo, self.hi)
-        s = jax.lax.stop_gradient(s)
-        # One Newton step that is differentiated: at a root, its derivative in p
-        # is exactly the implicit-function derivative -g_p / g_s.
-        g, dg = self._residual(s, p)
-        return s - g / jax.lax.stop_gradient(jnp.where(dg > 0, dg, 1.0))
+        lo, hi = jnp.asarray(self.lo, p.dtype), jnp.asarray(self.hi, p.dtype)
+
+        @jax.custom_jvp
+        def proj(p):
+            grid = jnp.linspace(lo, hi, self.n_grid, dtype=p.dtype)
+            s = grid[jnp.argmin(jnp.sum((jax.vmap(self.fn)(grid) - p) ** 2, axis=-1))]
+            for _ in range(self.newton_steps):
+                p1, p2 = self._derivs(s)
+                e = self.fn(s) - p
+                dg = p1 @ p1 + e @ p2
+                s = jnp.clip(s - (e @ p1) / jnp.where(dg > 0, dg, 1.0), lo, hi)
+            return s
+
+        @proj.defjvp
+        def proj_jvp(primals, tangents):
+            # Implicit function theorem on g(s, p) = (P(s) - p) . P'(s) = 0:
+            # ds = P'(s) . dp / (|P'|^2 + (P - p) . P''), written with differentiable
+            # operations (and s itself through proj again), so that higher
+            # derivatives are exact too. At a clipped end point s does not move.
+            (p,), (dp,) = primals, tangents
+            s = proj(p)
+            p1, p2 = self._derivs(s)
+            e = self.fn(s) - p
+            ds = (p1 @ dp) / (p1 @ p1 + e @ p2)
+            return s, jnp.where((s > lo) & (s < hi), ds, 0.0)
+
+        return proj(p)
 
 
 @frozen

@@ -26,7 +26,6 @@ from jaxmm.models import lagrange
 
 SYSTEMS = [jaxmm.NHH, jaxmm.NHNH]
 FACTORIZATIONS = ["christoffel", "alternative"]
-HYP = settings(max_examples=25, deadline=None, derandomize=True)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -135,15 +134,32 @@ REF = {
 
 def _ref_Q(system, q, P):
     """Q(q) = d2T/dqdot2 of the independent T (T is quadratic in qdot, so any qdot works)."""
-    return jax.hessian(REF[system.name]["T"], argnums=1)(q, jnp.zeros_like(q), P)
+    T = REF[system.name]["T"]
+    return jax.jacfwd(jax.jacfwd(T, argnums=1), argnums=1)(q, jnp.zeros_like(q), P)
 
 
 def _el_coriolis(system, q, qd, P):
     """Euler-Lagrange Coriolis vector (d2T/dqdot dq) qdot - dT/dq of the independent T."""
     T = REF[system.name]["T"]
-    dT_dqd = jax.grad(T, argnums=1)
-    mixed = jax.jacfwd(dT_dqd, argnums=0)(q, qd, P)
-    return mixed @ qd - jax.grad(T, argnums=0)(q, qd, P)
+    mixed = jax.jacfwd(jax.jacfwd(T, argnums=1), argnums=0)(q, qd, P)  # [a, b] = d2T / dqdot_a dq_b
+    return mixed @ qd - jax.jacfwd(T, argnums=0)(q, qd, P)
+
+
+def _ref_C(system, q, qd, P, factorization):
+    """Coriolis matrices from MODEL.md section 4, built from the independent Q(q).
+
+    Christoffel: C_kj = 1/2 sum_i (dQ_kj/dq_i + dQ_ki/dq_j - dQ_ij/dq_k) qdot_i.
+    Alternative: C = dQ/dt - 1/2 (d(Q qdot)/dq)^T.
+    """
+    Q_fn = lambda q_: _ref_Q(system, q_, P)
+    if factorization == "christoffel":
+        dQ = jax.jacfwd(Q_fn)(q)  # dQ[a, b, c] = dQ_ab / dq_c
+        return 0.5 * (
+            jnp.einsum("kji,i->kj", dQ, qd) + jnp.einsum("kij,i->kj", dQ, qd) - jnp.einsum("ijk,i->kj", dQ, qd)
+        )
+    Qdot = jax.jvp(Q_fn, (q,), (qd,))[1]
+    dQqd = jax.jacfwd(lambda q_: Q_fn(q_) @ qd)(q)
+    return Qdot - 0.5 * dQqd.T
 
 
 def _ref_reduced(system, q, zeta, P):
@@ -158,28 +174,161 @@ def _ref_reduced(system, q, zeta, P):
     Bs = G.T @ ref["B"](q, P)
     Qs_fn = lambda q_: ref["G"](q_, P).T @ _ref_Q(system, q_, P) @ ref["G"](q_, P)
     dQs = jax.jvp(Qs_fn, (q,), (qd,))[1]
-    return dict(Qs=G.T @ Q @ G, Cs_zeta=Cs_zeta, Ds=Ds, Bs=Bs, dQs=dQs)
+    Cs = {f: G.T @ (Q @ Gdot + _ref_C(system, q, qd, P, f) @ G) for f in FACTORIZATIONS}
+    return dict(Qs=G.T @ Q @ G, Cs_zeta=Cs_zeta, Ds=Ds, Bs=Bs, dQs=dQs, Cs=Cs)
 
 
 # --------------------------------------------------------------------------------------------------
-# Random states
+# Random states and one jitted evaluation of everything per system
 # --------------------------------------------------------------------------------------------------
-def _random_q(system, rng, n):
-    """Random configurations: wide angles; th2 of the RTR arm is a height in [0, 1] m."""
-    q = rng.uniform(-np.pi, np.pi, size=(n, len(system.q_names)))
-    q[:, :2] = rng.uniform(-3.0, 3.0, size=(n, 2))
-    if system.name == "nhh":
-        q[:, 4] = rng.uniform(0.0, 1.0, size=n)
-    return q
+N = 32  # every evaluation is a vmapped batch of N states: one compilation per system
 
 
-def _random_states(system, seed, n):
+def _random_states(system, seed):
+    """(q, qdot, zeta, c, tau), each (N, .): wide angles, th2 of the RTR arm a height in [0, 1] m.
+
+    ``qdot`` is a free generalized velocity (for the unconstrained Euler-Lagrange check); the
+    reduced checks use qdot = G(q) zeta.
+    """
     rng = np.random.default_rng(seed)
-    q = _random_q(system, rng, n)
-    zeta = rng.uniform(-1.5, 1.5, size=(n, len(system.zeta_names)))
-    c = rng.uniform(-0.5, 0.5, size=(n, len(system.ctrl_names)))
-    tau = rng.uniform(-5.0, 5.0, size=(n, system.mechanism.n_tau))
-    return jnp.asarray(q), jnp.asarray(zeta), jnp.asarray(c), jnp.asarray(tau)
+    n_q = len(system.q_names)
+    q = rng.uniform(-np.pi, np.pi, size=(N, n_q))
+    q[:, :2] = rng.uniform(-3.0, 3.0, size=(N, 2))
+    if system.name == "nhh":
+        q[:, 4] = rng.uniform(0.0, 1.0, size=N)
+    qd = rng.uniform(-2.0, 2.0, size=(N, n_q))
+    zeta = rng.uniform(-1.5, 1.5, size=(N, len(system.zeta_names)))
+    c = rng.uniform(-0.5, 0.5, size=(N, len(system.ctrl_names)))
+    tau = rng.uniform(-5.0, 5.0, size=(N, system.mechanism.n_tau))
+    return tuple(jnp.asarray(a) for a in (q, qd, zeta, c, tau))
+
+
+def _wrong_C(dQ, qd):
+    """Negative control: C = (1/2) dQ/dt (a classic mistake)."""
+    return 0.5 * jnp.einsum("abc,c->ab", dQ, qd)
+
+
+def _structural_checks(system, C_fns, q, zeta, tau, P):
+    """MODEL.md section 4's three checks for candidate Coriolis matrix functions ``C(dQ, qdot)``.
+
+    Returns (len(C_fns), 3) residuals (skew, energy, euler_lagrange), each normalised so that a
+    pass is at rounding level:
+    - skew: dQ*/dt - 2 C* (no C_K correction) must be skew-symmetric;
+    - energy: along zetadot = Q*^-1 (B* tau - C* zeta - D*), dE/dt - zeta^T B* tau must vanish
+      (E = jaxmm's energy, differentiated with jvp);
+    - euler_lagrange: C qdot against the independent EL Coriolis vector.
+    Q, G, B, U come from jaxmm here: only C varies.
+    """
+    mech = system.mechanism
+    G = mech.G(q, P)
+    qd = G @ zeta
+    Q_fn = lambda q_: lagrange.inertia_matrix(mech, q_, P)
+    Q, dQ = Q_fn(q), jax.jacfwd(Q_fn)(q)
+    Gdot = jax.jvp(lambda q_: mech.G(q_, P), (q,), (qd,))[1]
+    Qs = G.T @ Q @ G
+    dQs = jax.jvp(lambda q_: mech.G(q_, P).T @ Q_fn(q_) @ mech.G(q_, P), (q,), (qd,))[1]
+    Bs = G.T @ mech.B(q, P)
+    Ds = G.T @ jax.grad(lambda q_: lagrange.potential_energy(mech, q_, P))(q)
+    c = jnp.zeros(len(system.ctrl_names))
+    x = jnp.concatenate([q, zeta, c])
+    power = zeta @ Bs @ tau
+    h = _el_coriolis(system, q, qd, P)
+    E_lin = jax.linearize(lambda x_: system.energy(x_, P), x)[1]
+    rows = []
+    for C in C_fns:
+        Cm = C(dQ, qd)
+        Cs = G.T @ (Q @ Gdot + Cm @ G)
+        A = dQs - 2.0 * Cs
+        skew = jnp.max(jnp.abs(A + A.T)) / (1.0 + jnp.max(jnp.abs(dQs)))
+        zd = jnp.linalg.solve(Qs, Bs @ tau - Cs @ zeta - Ds)
+        dE = E_lin(jnp.concatenate([qd, zd, c]))
+        energy = jnp.abs(dE - power) / (1.0 + jnp.abs(power) + jnp.abs(zeta @ Ds) + jnp.abs(zeta @ Cs @ zeta))
+        el = jnp.max(jnp.abs(Cm @ qd - h)) / (1.0 + jnp.max(jnp.abs(h)))
+        rows.append(jnp.stack([skew, energy, el]))
+    return jnp.stack(rows)
+
+
+@functools.cache
+def _bundle(system):
+    """jit(vmap) of every quantity the tests compare, at a batch of N states.
+
+    Returns a dict: the independent reference's quantities, and under each factorization name
+    jaxmm's quantities with that Coriolis matrix (one compilation per system).
+    """
+    mech, P = system.mechanism, system.Params()
+    ref = REF[system.name]
+
+    def one(q, qd, zeta, c, tau):
+        out = {}
+        # reference: Euler-Lagrange vector and Q of the independent T, reduced model, energy, and the
+        # acceleration from Q* zetadot + C* zeta + D* = B* tau
+        out["qd"] = qd
+        out["el"] = _el_coriolis(system, q, qd, P)
+        out["Q_ref"] = _ref_Q(system, q, P)
+        out["C_ref"] = {f: _ref_C(system, q, qd, P, f) for f in FACTORIZATIONS}
+        out["Qdot_ref"] = jax.jvp(lambda q_: _ref_Q(system, q_, P), (q,), (qd,))[1]
+        mine = _ref_reduced(system, q, zeta, P)
+        G = ref["G"](q, P)
+        zd_ref = jnp.linalg.solve(mine["Qs"], mine["Bs"] @ tau - mine["Cs_zeta"] - mine["Ds"])
+        out["ref"] = mine
+        out["G_ref"] = G
+        out["xdot_ref"] = jnp.concatenate([G @ zeta, zd_ref, jnp.zeros_like(c)])
+        out["E_ref"] = 0.5 * zeta @ mine["Qs"] @ zeta + ref["U"](q, P)
+        # jaxmm
+        out["Q"] = lagrange.inertia_matrix(mech, q, P)
+        dQ = jax.jacfwd(lambda q_: lagrange.inertia_matrix(mech, q_, P))(q)
+        x = jnp.concatenate([q, zeta, c])
+        out["E"] = system.energy(x, P)
+        E_lin = jax.linearize(lambda x_: system.energy(x_, P), x)[1]
+        out["bodies"] = lagrange.christoffel_from_bodies(mech, q, qd, P)  # (Q, C, dQ/dt) at the free qdot
+        for f in FACTORIZATIONS:
+            o = out[f] = {}
+            # full-coordinate Coriolis vector at a free qdot
+            o["C"] = lagrange.coriolis_matrix(dQ, qd, f)
+            o["Cqd"] = o["C"] @ qd
+            # reduced model, open-loop plant, rate of the energy along the plant
+            red = system.reduced(q, zeta, P, f)
+            xdot = system.plant_rhs(x, tau, P, f)
+            o["red"], o["Cs_zeta"], o["xdot"] = red, red.Cs @ zeta, xdot
+            o["dE"] = E_lin(xdot)
+            o["power"] = zeta @ red.Bs @ tau
+            o["power_scale"] = (
+                jnp.abs(o["power"]) + jnp.abs(zeta @ red.Ds) + jnp.abs(zeta @ red.Cs @ zeta) + zeta @ red.Qs @ zeta
+            )
+        # structural checks for both factorizations and for the negative control C = 1/2 dQ/dt
+        cands = [functools.partial(lambda dQ_, qd_, f_: lagrange.coriolis_matrix(dQ_, qd_, f_), f_=f)
+                 for f in FACTORIZATIONS]  # fmt: skip
+        checks = _structural_checks(system, (*cands, _wrong_C), q, zeta, tau, P)
+        for i, f in enumerate(FACTORIZATIONS):
+            out[f]["checks"] = checks[i]
+        out["checks_wrong"] = checks[-1]
+        return out
+
+    return jax.jit(jax.vmap(one))
+
+
+def _select(out, factorization):
+    """The shared entries plus those of ``factorization``."""
+    sel = {k: v for k, v in out.items() if k not in FACTORIZATIONS}
+    sel.update(out[factorization])
+    return sel
+
+
+@functools.cache
+def _evaluate_seed(system, seed):
+    return jax.tree.map(np.asarray, _bundle(system)(*_random_states(system, seed)))
+
+
+def _evaluate(system, factorization, seed):
+    return _select(_evaluate_seed(system, seed), factorization)
+
+
+def _evaluate_at(system, factorization, q, zeta):
+    """The bundle at one state (tiled to the batch size so that nothing recompiles); tau = 0, c = 0."""
+    tile = lambda a: jnp.tile(jnp.asarray(a, dtype=float), (N, 1))
+    args = (tile(q), tile(np.zeros(len(q))), tile(zeta), jnp.zeros((N, len(system.ctrl_names))),
+            jnp.zeros((N, system.mechanism.n_tau)))  # fmt: skip
+    return _select(jax.tree.map(lambda a: np.asarray(a)[0], _bundle(system)(*args)), factorization)
 
 
 def _vec(n, lo, hi):
@@ -187,16 +336,10 @@ def _vec(n, lo, hi):
 
 
 @functools.cache
-def _jit_coriolis_pair(system, factorization):
-    """Jitted (C qdot from jaxmm, EL vector from the reference, Q from jaxmm, Q from the reference)."""
-    mech, P = system.mechanism, system.Params()
-
-    def f(q, qd):
-        dQ = jax.jacfwd(lambda q_: lagrange.inertia_matrix(mech, q_, P))(q)
-        C = lagrange.coriolis_matrix(dQ, qd, factorization)
-        return C @ qd, _el_coriolis(system, q, qd, P), lagrange.inertia_matrix(mech, q, P), _ref_Q(system, q, P)
-
-    return jax.jit(f)
+def _arm():
+    S = jaxmm.NHNH
+    P, task, gains = S.Params(), S.paper_task(), S.paper_gains()
+    return jax.jit(lambda q_r: frenet_arm_control(q_r, P, task.arm_path, gains.Lambda))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -235,59 +378,50 @@ SECTION8 = {
         Cs_zeta=[-0.928250, 0.451223, 0.156674, 0.021218, -0.028406],
     ),
 }
+K_L_PAPER = [[1.0062571, 0.0796800], [-3.1032647, 0.1623637]]
+XI_M_PAPER = [-0.0600561, 0.0894792]
 
 
 def test_section8_nhnh_arm_frenet_at_paper_pose():
     S = jaxmm.NHNH
-    x0, task, gains = S.paper_state(), S.paper_task(), S.paper_gains()
-    u_r, xi_m, K_l, _ = frenet_arm_control(x0[3:7], S.Params(), task.arm_path, gains.Lambda)
-    np.testing.assert_allclose(xi_m, [-0.0600561, 0.0894792], rtol=0, atol=PRINTED)
-    np.testing.assert_allclose(K_l, [[1.0062571, 0.0796800], [-3.1032647, 0.1623637]], rtol=0, atol=PRINTED)
+    u_r, xi_m, K_l, _ = _arm()(S.paper_state()[3:7])
+    np.testing.assert_allclose(xi_m, XI_M_PAPER, rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(K_l, K_L_PAPER, rtol=0, atol=PRINTED)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(K_l), 2), 3.2649191, rtol=0, atol=PRINTED)
-    # u_r = -K_l^-1 Lambda xi_m (29), checked with numpy's solver; 1e-12: one 2x2 solve in float64.
-    np.testing.assert_allclose(
-        u_r, -np.linalg.solve(np.asarray(K_l), np.diag([2.0, 2.0]) @ np.asarray(xi_m)), rtol=1e-12, atol=1e-14
-    )
+    # u_r = -K_l^-1 Lambda xi_m (29) with Lambda = diag(2, 2), by numpy's solver; 1e-12: one 2x2 solve.
+    u_ref = -np.linalg.solve(np.asarray(K_l), np.diag([2.0, 2.0]) @ np.asarray(xi_m))
+    np.testing.assert_allclose(u_r, u_ref, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 @pytest.mark.parametrize("factorization", FACTORIZATIONS)
 def test_section8_reduced_model(system, factorization):
-    ref = SECTION8[system.name]
-    P = system.Params()
-    q, zeta = jnp.array(ref["q"]), jnp.array(ref["zeta"])
-    red = system.reduced(q, zeta, P, factorization)
-    np.testing.assert_allclose(red.Qs, ref["Qs"], rtol=0, atol=PRINTED)
-    np.testing.assert_allclose(red.Ds, ref["Ds"], rtol=0, atol=PRINTED)
-    np.testing.assert_allclose(red.Cs @ zeta, ref["Cs_zeta"], rtol=0, atol=PRINTED)
-    x = jnp.concatenate([q, zeta, jnp.zeros(len(system.ctrl_names))])
-    np.testing.assert_allclose(system.energy(x, P), ref["E"], rtol=0, atol=PRINTED)
-    # The independent reference reproduces the same printed numbers (so the spec, the reference and
-    # the code agree three ways).
-    mine = _ref_reduced(system, q, zeta, P)
-    np.testing.assert_allclose(mine["Qs"], ref["Qs"], rtol=0, atol=PRINTED)
-    np.testing.assert_allclose(mine["Cs_zeta"], ref["Cs_zeta"], rtol=0, atol=PRINTED)
-    np.testing.assert_allclose(mine["Ds"], ref["Ds"], rtol=0, atol=PRINTED)
-    G = REF[system.name]["G"](q, P)
-    E_ref = 0.5 * (G @ zeta) @ _ref_Q(system, q, P) @ (G @ zeta) + REF[system.name]["U"](q, P)
-    np.testing.assert_allclose(E_ref, ref["E"], rtol=0, atol=PRINTED)
+    num = SECTION8[system.name]
+    out = _evaluate_at(system, factorization, num["q"], num["zeta"])
+    np.testing.assert_allclose(out["red"].Qs, num["Qs"], rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(out["red"].Ds, num["Ds"], rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(out["Cs_zeta"], num["Cs_zeta"], rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(out["E"], num["E"], rtol=0, atol=PRINTED)
+    # The independent reference reproduces the same printed numbers: spec, reference and code agree.
+    np.testing.assert_allclose(out["ref"]["Qs"], num["Qs"], rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(out["ref"]["Cs_zeta"], num["Cs_zeta"], rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(out["ref"]["Ds"], num["Ds"], rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(out["E_ref"], num["E"], rtol=0, atol=PRINTED)
 
 
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 def test_section8_factorizations_differ_in_C_not_in_C_zeta(system):
-    ref = SECTION8[system.name]
-    P = system.Params()
-    q, zeta = jnp.array(ref["q"]), jnp.array(ref["zeta"])
-    ch = system.reduced(q, zeta, P, "christoffel")
-    alt = system.reduced(q, zeta, P, "alternative")
+    num = SECTION8[system.name]
+    ch = _evaluate_at(system, "christoffel", num["q"], num["zeta"])
+    alt = _evaluate_at(system, "alternative", num["q"], num["zeta"])
     # Same Coriolis vector: both are exact factorizations; 1e-12 is float64 rounding on O(1) entries.
-    np.testing.assert_allclose(ch.Cs @ zeta, alt.Cs @ zeta, rtol=0, atol=1e-12)
-    # ... but different matrices: entries differ by O(0.1) at this state (far above rounding).
-    assert np.max(np.abs(np.asarray(ch.Cs - alt.Cs))) > 1e-2
+    np.testing.assert_allclose(ch["Cs_zeta"], alt["Cs_zeta"], rtol=0, atol=1e-12)
+    # ... but different matrices: entries differ by O(0.1) at this state, far above rounding.
+    assert np.max(np.abs(ch["red"].Cs - alt["red"].Cs)) > 1e-2
 
 
 # --------------------------------------------------------------------------------------------------
-# 2. C qdot = Euler-Lagrange Coriolis vector; Q = hessian of the independent T
+# 2. C qdot = Euler-Lagrange Coriolis vector; Q = hessian of the independent T; negative control
 # --------------------------------------------------------------------------------------------------
 # Both sides are exact derivatives evaluated in float64 (different formulas, same function):
 # they can differ only by rounding, ~1e-16 times O(100) operations on O(10) magnitudes.
@@ -296,108 +430,74 @@ EXACT = 1e-11
 
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 @pytest.mark.parametrize("factorization", FACTORIZATIONS)
-def test_coriolis_vector_matches_euler_lagrange(system, factorization):
-    f = _jit_coriolis_pair(system, factorization)
-    n = len(system.q_names)
-
-    @HYP
-    @given(q=_vec(n, -np.pi, np.pi), qd=_vec(n, -2.0, 2.0))
-    def check(q, qd):
-        Cq, h, Q, Q_ref = f(jnp.asarray(q), jnp.asarray(qd))
-        scale = 1.0 + np.max(np.abs(np.asarray(h)))
-        np.testing.assert_allclose(Cq, h, rtol=0, atol=EXACT * scale)
-        np.testing.assert_allclose(Q, Q_ref, rtol=0, atol=EXACT)
-
-    check()
-
-
-def _wrong_C(dQ, qd):
-    """Negative control: C = (1/2) dQ/dt (a classic mistake)."""
-    return 0.5 * jnp.einsum("abc,c->ab", dQ, qd)
-
-
-def _checks_for(system, C_fn, q, zeta, tau, P):
-    """The three checks of MODEL.md section 4 for a candidate Coriolis matrix ``C_fn(dQ, qdot)``.
-
-    Returns residuals (skew, energy, euler_lagrange), each normalised so that a pass is ~1e-14:
-    - skew: dQ*/dt - 2 C* (no C_K correction) must be skew-symmetric;
-    - energy: along zetadot = Q*^-1 (B* tau - C* zeta - D*), dE/dt - zeta^T B* tau must vanish
-      (E from jaxmm's energy, differentiated with jvp);
-    - euler_lagrange: C qdot against the independent EL Coriolis vector.
-    """
-    mech = system.mechanism
-    G = mech.G(q, P)
-    qd = G @ zeta
-    Q_fn = lambda q_: lagrange.inertia_matrix(mech, q_, P)
-    Q, dQ = Q_fn(q), jax.jacfwd(Q_fn)(q)
-    C = C_fn(dQ, qd)
-    Gdot = jax.jvp(lambda q_: mech.G(q_, P), (q,), (qd,))[1]
-    Cs = G.T @ (Q @ Gdot + C @ G)
-    Qs = G.T @ Q @ G
-    dQs = jax.jvp(lambda q_: mech.G(q_, P).T @ Q_fn(q_) @ mech.G(q_, P), (q,), (qd,))[1]
-    A = dQs - 2.0 * Cs
-    skew = jnp.max(jnp.abs(A + A.T)) / (1.0 + jnp.max(jnp.abs(dQs)))
-
-    Bs = G.T @ mech.B(q, P)
-    Ds = G.T @ jax.grad(lambda q_: lagrange.potential_energy(mech, q_, P))(q)
-    zd = jnp.linalg.solve(Qs, Bs @ tau - Cs @ zeta - Ds)
-    c = jnp.zeros(len(system.ctrl_names))
-    x = jnp.concatenate([q, zeta, c])
-    xdot = jnp.concatenate([qd, zd, c])
-    dE = jax.jvp(lambda x_: system.energy(x_, P), (x,), (xdot,))[1]
-    power = zeta @ Bs @ tau
-    energy = jnp.abs(dE - power) / (1.0 + jnp.abs(power) + jnp.abs(zeta @ Ds) + jnp.abs(zeta @ Cs @ zeta))
-
-    h = _el_coriolis(system, q, qd, P)
-    el = jnp.max(jnp.abs(C @ qd - h)) / (1.0 + jnp.max(jnp.abs(h)))
-    return skew, energy, el
+@pytest.mark.parametrize("seed", [0, 1])
+def test_coriolis_vector_matches_euler_lagrange(system, factorization, seed):
+    out = _evaluate(system, factorization, seed)
+    scale = 1.0 + np.max(np.abs(out["el"]), axis=1, keepdims=True)
+    assert np.all(np.abs(out["Cqd"] - out["el"]) <= EXACT * scale), np.max(np.abs(out["Cqd"] - out["el"]) / scale)
+    np.testing.assert_allclose(out["Q"], out["Q_ref"], rtol=0, atol=EXACT)
+    # Not vacuous: the Coriolis vector is O(1) at these states.
+    assert np.median(np.max(np.abs(out["el"]), axis=1)) > 0.1
 
 
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
-def test_negative_control_half_Qdot_passes_skew_and_energy_but_fails_euler_lagrange(system):
-    P = system.Params()
-    q, zeta, _, tau = _random_states(system, seed=11, n=16)
-    good = lambda dQ, qd: lagrange.coriolis_matrix(dQ, qd, "christoffel")
-    run = lambda C_fn: jax.jit(jax.vmap(lambda q_, z_, t_: _checks_for(system, C_fn, q_, z_, t_, P)))(q, zeta, tau)
-    skew_w, energy_w, el_w = map(np.asarray, run(_wrong_C))
-    skew_g, energy_g, el_g = map(np.asarray, run(good))
-    # The correct C passes all three at rounding level (1e-11 leaves room for Q*^-1 conditioning).
-    assert skew_g.max() < EXACT and energy_g.max() < EXACT and el_g.max() < EXACT
-    # C = 1/2 dQ/dt passes the two structural checks just as well ...
+@pytest.mark.parametrize("factorization", FACTORIZATIONS)
+def test_coriolis_matrices_match_reference_formulas(system, factorization):
+    # The whole matrix, not only C qdot: MODEL.md section 4's formulas applied to the independent Q.
+    out = _evaluate(system, factorization, seed=2)
+    # Exact derivatives on both sides, O(1-10) entries: rounding only (see EXACT).
+    np.testing.assert_allclose(out["C"], out["C_ref"][factorization], rtol=0, atol=EXACT)
+    # Reduced C* = G^T (Q Gdot + C G); reduce() builds the Christoffel C its own way (from the bodies).
+    np.testing.assert_allclose(out["red"].Cs, out["ref"]["Cs"][factorization], rtol=0, atol=EXACT)
+
+
+@pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
+def test_christoffel_from_bodies_matches_reference(system):
+    out = _evaluate(system, "christoffel", seed=4)
+    Q, C, Qdot = out["bodies"]
+    # Same exact quantities by different formulas: rounding only (see EXACT).
+    np.testing.assert_allclose(Q, out["Q_ref"], rtol=0, atol=EXACT)
+    np.testing.assert_allclose(C, out["C_ref"]["christoffel"], rtol=0, atol=EXACT)
+    np.testing.assert_allclose(Qdot, out["Qdot_ref"], rtol=0, atol=EXACT)
+    scale = 1.0 + np.max(np.abs(out["el"]), axis=1, keepdims=True)
+    Cqd = np.einsum("kij,kj->ki", C, out["qd"])
+    assert np.all(np.abs(Cqd - out["el"]) <= EXACT * scale)
+
+
+@pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
+@pytest.mark.parametrize("factorization", FACTORIZATIONS)
+def test_negative_control_half_Qdot_passes_skew_and_energy_but_fails_euler_lagrange(system, factorization):
+    out = _evaluate(system, factorization, seed=11)
+    skew, energy, el = out["checks"].T
+    skew_w, energy_w, el_w = out["checks_wrong"].T
+    # The real C passes energy and Euler-Lagrange at rounding level (EXACT leaves room for Q*^-1
+    # conditioning); the bare skew check holds for Christoffel only (the alternative needs C_K).
+    assert skew.max() < EXACT if factorization == "christoffel" else skew.min() > 1e-3
+    assert energy.max() < EXACT and el.max() < EXACT
+    # C = 1/2 dQ/dt passes both structural checks just as well ...
     assert skew_w.max() < EXACT and energy_w.max() < EXACT
-    # ... but its Coriolis vector is wrong by O(1) relative at every random state (>> 1e-11).
+    # ... but its Coriolis vector is off by 2-50 % at every random state (measured), far above EXACT.
     assert el_w.min() > 1e-3
 
 
 # --------------------------------------------------------------------------------------------------
-# Reduced model against the independent reference at random states
+# Reduced model and open-loop plant against the independent reference at random states
 # --------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 @pytest.mark.parametrize("factorization", FACTORIZATIONS)
 def test_reduced_model_matches_independent_reference(system, factorization):
-    P = system.Params()
-    q, zeta, c, tau = _random_states(system, seed=3, n=32)
-
-    def one(q_, z_, c_, t_):
-        red = system.reduced(q_, z_, P, factorization)
-        mine = _ref_reduced(system, q_, z_, P)
-        x = jnp.concatenate([q_, z_, c_])
-        xdot = system.plant_rhs(x, t_, P, factorization)
-        # Independent acceleration: Q* zetadot + C* zeta + D* = B* tau with the reference's terms.
-        zd_ref = jnp.linalg.solve(mine["Qs"], mine["Bs"] @ t_ - mine["Cs_zeta"] - mine["Ds"])
-        qd_ref = REF[system.name]["G"](q_, P) @ z_
-        xdot_ref = jnp.concatenate([qd_ref, zd_ref, jnp.zeros_like(c_)])
-        return red, mine, xdot, xdot_ref
-
-    red, mine, xdot, xdot_ref = jax.jit(jax.vmap(one))(q, zeta, c, tau)
-    # Exact derivatives both sides, O(10) magnitudes: agreement to rounding (see EXACT).
+    out = _evaluate(system, factorization, seed=3)
+    red, mine = out["red"], out["ref"]
+    # Exact derivatives on both sides, O(1-10) magnitudes: agreement to rounding (see EXACT).
     np.testing.assert_allclose(red.Qs, mine["Qs"], rtol=0, atol=EXACT)
     np.testing.assert_allclose(red.Ds, mine["Ds"], rtol=0, atol=EXACT * 10)
     np.testing.assert_allclose(red.Bs, mine["Bs"], rtol=0, atol=EXACT)
-    np.testing.assert_allclose(jnp.einsum("kij,kj->ki", red.Cs, zeta), mine["Cs_zeta"], rtol=0, atol=EXACT * 10)
-    np.testing.assert_allclose(red.G, jax.vmap(lambda q_: REF[system.name]["G"](q_, P))(q), rtol=0, atol=1e-15)
-    # The acceleration involves Q*^-1 (condition number up to ~1e4 for (nh,h)): 1e-8 absolute on O(100) values.
-    np.testing.assert_allclose(xdot, xdot_ref, rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(out["Cs_zeta"], mine["Cs_zeta"], rtol=0, atol=EXACT * 10)
+    np.testing.assert_allclose(red.G, out["G_ref"], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out["E"], out["E_ref"], rtol=1e-13, atol=1e-12)
+    # The acceleration goes through Q*^-1 (condition number up to ~1e4 for (nh,h)): 1e-8 absolute on
+    # O(1-100) values still separates rounding from any modelling error.
+    np.testing.assert_allclose(out["xdot"], out["xdot_ref"], rtol=1e-9, atol=1e-8)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -409,54 +509,44 @@ ENERGY_START = {"nhnh": [0.5, 0.8, 0.4, -0.3], "nhh": [0.5, 0.8, 0.4, -0.3, 0.7]
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 def test_energy_conserved_without_torque_rk4(system):
     P = system.Params()
-    x0 = system.paper_state()
     nq, nz = len(system.q_names), len(system.zeta_names)
-    x0 = x0.at[nq : nq + nz].set(jnp.array(ENERGY_START[system.name]))
+    x0 = system.paper_state().at[nq : nq + nz].set(jnp.array(ENERGY_START[system.name]))
     tau = jnp.zeros(system.mechanism.n_tau)
     dt, n_steps = 1e-3, 5000
     f = lambda x: (system.plant_rhs(x, tau, P), None)
+    potential = lambda x: lagrange.potential_energy(system.mechanism, x[:nq], P)
 
     @jax.jit
     def run(x):
         def step(x_, _):
             x_new, _ = jaxmm.rk4_step(f, x_, dt)
-            return x_new, system.energy(x_new, P)
+            return x_new, (system.energy(x_new, P), potential(x_new))
 
         return jax.lax.scan(step, x, None, length=n_steps)
 
-    xT, E = run(x0)
+    xT, (E, U) = run(x0)
+    E, U = np.asarray(E), np.asarray(U)
     E0 = float(system.energy(x0, P))
-    drift = np.max(np.abs(np.asarray(E) - E0)) / abs(E0)
-    # RK4 at dt = 1e-3 has a local error ~dt^5 |x^(5)|; over 5000 steps the energy error of this smooth
-    # motion stays ~1e-9 relative; 1e-6 is the spec's bound. A wrong sign or factor anywhere in
-    # Q*, C*, D* gives O(1e-2) or larger drift.
+    drift = np.max(np.abs(E - E0)) / abs(E0)
+    # RK4 at dt = 1e-3: local error ~dt^5 |x^(5)|, so the energy of this smooth motion drifts by <= 1e-11
+    # relative over 5000 steps; 1e-6 is the spec's bound. A wrong sign or factor anywhere in Q*, C*, D*
+    # drifts by O(1e-2) or more.
     assert drift < 1e-6, drift
     # Not vacuous: the mechanism really moved and traded energy between T and U.
     assert np.max(np.abs(np.asarray(xT - x0)[:nq])) > 0.5
-    T0 = float(system.energy(x0, P) - lagrange.potential_energy(system.mechanism, x0[:nq], P))
-    TT = float(system.energy(xT, P) - lagrange.potential_energy(system.mechanism, xT[:nq], P))
-    assert abs(TT - T0) > 0.1 * T0
+    assert np.ptp(U) > 0.1 * (E0 - float(potential(x0)))
 
 
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 @pytest.mark.parametrize("factorization", FACTORIZATIONS)
 def test_power_balance_with_torques(system, factorization):
-    P = system.Params()
-    q, zeta, c, tau = _random_states(system, seed=5, n=64)
-
-    def one(q_, z_, c_, t_):
-        x = jnp.concatenate([q_, z_, c_])
-        xdot = system.plant_rhs(x, t_, P, factorization)
-        dE = jax.jvp(lambda x__: system.energy(x__, P), (x,), (xdot,))[1]
-        red = system.reduced(q_, z_, P, factorization)
-        power = z_ @ red.Bs @ t_
-        scale = jnp.abs(power) + jnp.abs(z_ @ red.Ds) + jnp.abs(z_ @ red.Cs @ z_) + z_ @ red.Qs @ z_
-        return dE, power, scale
-
-    dE, power, scale = map(np.asarray, jax.jit(jax.vmap(one))(q, zeta, c, tau))
-    # dE/dt is a sum of O(10-100) terms that cancel to zeta^T B* tau; rounding in the solve for zetadot
-    # (Q* condition up to ~1e4) bounds the residual at ~1e-12 of the terms' size: 1e-10 relative.
-    assert np.all(np.abs(dE - power) <= 1e-10 * scale), np.max(np.abs(dE - power) / scale)
+    out = _evaluate(system, factorization, seed=5)
+    res = np.abs(out["dE"] - out["power"])
+    # dE/dt is a sum of O(1-100) terms that cancel to zeta^T B* tau; rounding (amplified by the solve
+    # for zetadot, Q* condition up to ~1e4) keeps the residual ~1e-13 of the terms' size: 1e-10 relative.
+    assert np.all(res <= 1e-10 * out["power_scale"]), np.max(res / out["power_scale"])
+    # Not vacuous: the torques do O(1) work.
+    assert np.median(np.abs(out["power"])) > 0.1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -465,29 +555,23 @@ def test_power_balance_with_torques(system, factorization):
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 @pytest.mark.parametrize("factorization", FACTORIZATIONS)
 def test_skew_symmetry_and_correction_matrix(system, factorization):
-    P = system.Params()
-    q, zeta, _, _ = _random_states(system, seed=7, n=64)
-
-    def one(q_, z_):
-        red = system.reduced(q_, z_, P, factorization)
-        return red, _ref_reduced(system, q_, z_, P)["dQs"]
-
-    red, dQs_ref = jax.jit(jax.vmap(one))(q, zeta)
-    dQs, Cs, CK = map(np.asarray, (red.dQs, red.Cs, red.CK))
+    out = _evaluate(system, factorization, seed=7)
+    red = out["red"]
+    dQs, Cs, CK = red.dQs, red.Cs, red.CK
     size = 1.0 + np.max(np.abs(dQs))
     # dQ*/dt against the jvp of the independent Q*(q) = G^T Q G along qdot = G zeta: rounding only.
-    np.testing.assert_allclose(dQs, dQs_ref, rtol=0, atol=EXACT)
+    np.testing.assert_allclose(dQs, out["ref"]["dQs"], rtol=0, atol=EXACT)
     A = dQs - 2.0 * (Cs + CK)
     # Skew-symmetric to rounding (entries O(1-10), float64): 1e-12 relative to the largest entry.
     assert np.max(np.abs(A + np.swapaxes(A, 1, 2))) < 1e-12 * size
-    # C_K is (1/2)(dQ*/dt - C* - C*^T), recomputed here from the returned pieces.
-    np.testing.assert_allclose(CK, 0.5 * (dQs - Cs - np.swapaxes(Cs, 1, 2)), rtol=0, atol=1e-13 * size)
+    # C_K is (1/2)(dQ*/dt - C* - C*^T), recomputed here from the returned pieces (same rounding bound).
+    np.testing.assert_allclose(CK, 0.5 * (dQs - Cs - np.swapaxes(Cs, 1, 2)), rtol=0, atol=1e-12 * size)
     ck = np.max(np.abs(CK), axis=(1, 2))
     if factorization == "christoffel":
-        # Christoffel C makes dQ*/dt - 2 C* skew on its own: C_K vanishes up to rounding.
+        # Christoffel C makes dQ*/dt - 2 C* skew by itself: C_K vanishes up to rounding.
         assert ck.max() < 1e-12 * size
     else:
-        # The alternative factorization needs a correction of O(0.1-1) at generic states (zeta ~ 1).
+        # The alternative factorization needs a correction of O(0.1-1) at generic states (|zeta| ~ 1).
         assert ck.min() > 1e-3
 
 
@@ -497,17 +581,16 @@ def test_skew_symmetry_and_correction_matrix(system, factorization):
 def _closed_form_arm(q_r, P, center=(1.0, 0.6), radius=0.25):
     """(xi_m, K_l) of the pendulum tip against the paper's clockwise circle, in numpy (paper 6.1).
 
-    With the typos fixed: phi_i = sum_{j<=i} theta_j inside cos/sin; theta_rm is the circle's
-    tangent angle at the projection (clockwise: polar angle - pi/2); c = -1/R = -4; l_m is the
-    signed Frenet distance (left normal of a clockwise circle points outwards: l_m = |p - O| - R).
+    With the paper's index typos fixed: phi_i = sum_{j<=i} theta_j inside cos/sin; theta_rm is the
+    circle's tangent angle at the projection (clockwise: polar angle - pi/2); c = -1/R = -4; l_m is
+    the signed Frenet distance (the left normal of a clockwise circle points outwards: l_m = |p - O| - R).
     """
     th = np.asarray(q_r[:3], dtype=float)
     L = np.array([P.l1, P.l2, P.l3])
     phi = np.cumsum(th)
     p = np.array([np.sum(L * np.cos(phi)), np.sum(L * np.sin(phi))])
     d = p - np.asarray(center)
-    alpha = np.arctan2(d[1], d[0])
-    th_rm = alpha - np.pi / 2
+    th_rm = np.arctan2(d[1], d[0]) - np.pi / 2
     l_m = np.hypot(d[0], d[1]) - radius
     c = -1.0 / radius
     th_err = np.angle(np.exp(1j * (phi[2] - th_rm)))
@@ -523,27 +606,23 @@ def _closed_form_arm(q_r, P, center=(1.0, 0.6), radius=0.25):
     return np.array([l_m, th_err]), K
 
 
-def test_closed_form_K_l_matches_autodiff_near_paper_pose():
-    S = jaxmm.NHNH
-    P, task, gains = S.Params(), S.paper_task(), S.paper_gains()
-    f = jax.jit(lambda q_r: frenet_arm_control(q_r, P, task.arm_path, gains.Lambda)[1:3])
-    q0 = np.asarray(S.paper_state()[3:7])
+def test_closed_form_reference_reproduces_section8():
+    # Guards the reference against sharing a typo with the code: it alone must give MODEL.md's numbers.
+    xi_ref, K_ref = _closed_form_arm(np.asarray(jaxmm.NHNH.paper_state()[3:7]), jaxmm.NHNH.Params())
+    np.testing.assert_allclose(K_ref, K_L_PAPER, rtol=0, atol=PRINTED)
+    np.testing.assert_allclose(xi_ref, XI_M_PAPER, rtol=0, atol=PRINTED)
 
-    @HYP
-    @given(dq=_vec(4, -0.4, 0.4), psi=st.floats(-3.0, 3.0))
-    def check(dq, psi):
-        q_r = q0 + dq
-        q_r[3] = psi
-        xi, K = f(jnp.asarray(q_r))
-        xi_ref, K_ref = _closed_form_arm(q_r, P)
-        # Same exact quantity by two routes (autodiff through the projection vs the paper's formulas),
-        # O(1) entries: float64 rounding, 1e-12.
-        np.testing.assert_allclose(xi, xi_ref, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(K, K_ref, rtol=0, atol=1e-12)
 
-    check()
-
-    # The reference itself reproduces MODEL.md section 8 (guards against a reference with the same typo).
-    xi_ref, K_ref = _closed_form_arm(q0, P)
-    np.testing.assert_allclose(K_ref, [[1.0062571, 0.0796800], [-3.1032647, 0.1623637]], rtol=0, atol=PRINTED)
-    np.testing.assert_allclose(xi_ref, [-0.0600561, 0.0894792], rtol=0, atol=PRINTED)
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(dq=_vec(3, -0.4, 0.4), psi=st.floats(-3.0, 3.0))
+def test_closed_form_K_l_matches_autodiff_near_paper_pose(dq, psi):
+    q_r = np.asarray(jaxmm.NHNH.paper_state()[3:7]).copy()
+    q_r[:3] += dq
+    q_r[3] = psi
+    _, xi, K, fr = _arm()(jnp.asarray(q_r))
+    xi_ref, K_ref = _closed_form_arm(q_r, jaxmm.NHNH.Params())
+    # Same exact quantity by two routes (autodiff through the projection vs the paper's formulas), O(1)
+    # entries: float64 rounding, 1e-12.
+    np.testing.assert_allclose(xi, xi_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(K, K_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fr.c, -4.0, rtol=0, atol=1e-12)
