@@ -6,6 +6,8 @@ G = blockdiag(G1, G2) and zeta = (v, omega, arm velocities).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 from jax.scipy.linalg import block_diag
 
@@ -13,9 +15,12 @@ from .._pytree import frozen
 from . import platform as _platform
 
 
-@frozen
-class RTRParams:
-    """Physical parameters of the unicycle + RTR arm, (nh,h). SI units."""
+@dataclasses.dataclass(frozen=True)
+class PlatformParams:
+    """The unicycle's parameters (MODEL.md section 1), shared by both mobile manipulators. SI units.
+
+    ``d``, ``h``: the arm base frame's origin at platform point (d, 0, h).
+    """
 
     m_p: float = 10.0
     I_p: float = 0.5
@@ -23,6 +28,12 @@ class RTRParams:
     b: float = 0.25
     d: float = 0.2
     h: float = 0.3
+
+
+@frozen
+class RTRParams(PlatformParams):
+    """Physical parameters of the unicycle + RTR arm, (nh,h). SI units."""
+
     l2: float = 0.3
     l3: float = 0.2
     m1: float = 2.0
@@ -33,19 +44,13 @@ class RTRParams:
 
 
 @frozen
-class PendulumParams:
+class PendulumParams(PlatformParams):
     """Physical parameters of the unicycle + nonholonomic 3-pendulum, (nh,nh). SI units.
 
     ``a2``, ``a3`` are the Nakamura gear ratios (paper (4)); ``I_w`` is the
     input wheel's inertia, reflected motor inertia included.
     """
 
-    m_p: float = 10.0
-    I_p: float = 0.5
-    r: float = 0.1
-    b: float = 0.25
-    d: float = 0.2
-    h: float = 0.3
     l1: float = 0.6
     l2: float = 0.75
     l3: float = 0.4
