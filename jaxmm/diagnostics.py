@@ -64,11 +64,13 @@ def init(n_tau: int, dtype) -> Diagnostics:
 def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagnostics:
     """Fold the state ``x`` at step index ``step`` and its StepInfo into ``d``."""
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(info.tau))
+    # Each flag needs its condition observed: a NaN margin or rcond (a state that
+    # already blew up) raises only NONFINITE, not every other flag too.
     new = (
         jnp.where(finite, 0, NONFINITE)
-        | jnp.where(info.margin_platform > frenet_tol, 0, FRENET_PLATFORM)
-        | jnp.where(info.margin_arm > frenet_tol, 0, FRENET_ARM)
-        | jnp.where(info.rcond >= singular_tol, 0, SINGULAR)
+        | jnp.where(info.margin_platform <= frenet_tol, FRENET_PLATFORM, 0)
+        | jnp.where(info.margin_arm <= frenet_tol, FRENET_ARM, 0)
+        | jnp.where(info.rcond < singular_tol, SINGULAR, 0)
     ).astype(jnp.int32)
     first = jnp.where((d.first_flag_step < 0) & (new != 0), step, d.first_flag_step).astype(jnp.int32)
     bits = jnp.array(list(FLAG_NAMES), jnp.int32)

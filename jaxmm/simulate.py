@@ -75,7 +75,15 @@ def _leaf_info(name, value, template):
         out.append(arr)
     if len(sizes) > 1:
         raise InputError(f"{name}: batched leaves have different batch sizes {sorted(sizes)}")
-    return (sizes.pop() if sizes else None), jax.tree_util.tree_unflatten(treedef, out)
+    if not sizes:
+        return None, jax.tree_util.tree_unflatten(treedef, out)
+    # Partly batched (e.g. only K2 given per rollout): broadcast the shared leaves,
+    # so the whole argument is mapped along axis 0.
+    B = sizes.pop()
+    out = [
+        a if a.shape != np.shape(t) else np.broadcast_to(a, (B, *a.shape)) for a, t in zip(out, t_leaves, strict=True)
+    ]
+    return B, jax.tree_util.tree_unflatten(treedef, out)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,6 +157,7 @@ class Simulator:
                           summary=summary if summary is not None else SummaryConfig())  # fmt: skip
         self.n_traces = 0  # incremented each time the rollout is traced (compiled)
         self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model"))
+        self._signals_jitted = jax.jit(self._signals_batched, static_argnames="axes")
 
     # --- defaults and validation -----------------------------------------------
     def templates(self):
@@ -224,14 +233,17 @@ class Simulator:
         Each entry has shape (..., n_save + 1[, k]) like ``result.state``.
         """
         a = result.inputs
-        sig = lambda x, g, n, tk: self.system.signals(x, g, n, tk, self.coriolis)  # noqa: E731
-        over_time = jax.vmap(sig, in_axes=(0, None, None, None))
-        fn = over_time
+        axes = None
         if result.batch_size is not None:
-            _, axes, _ = self.prepare(a["x0"], a["gains"], a["plant"], a["nominal"], a["task"])
-            fn = jax.vmap(over_time, in_axes=(0, axes[1], axes[3], axes[4]))
-        out = jax.jit(fn)(jnp.asarray(result.state), a["gains"], a["nominal"], a["task"])
+            _, in_axes, _ = self.prepare(a["x0"], a["gains"], a["plant"], a["nominal"], a["task"])
+            axes = (0, in_axes[1], in_axes[3], in_axes[4])
+        out = self._signals_jitted(jnp.asarray(result.state), a["gains"], a["nominal"], a["task"], axes=axes)
         return {k: np.asarray(v) for k, v in out.items()}
+
+    def _signals_batched(self, xs, gains, nominal, task, axes):
+        sig = lambda x, g, n, tk: self.system.signals(x, g, n, tk, self.coriolis)  # noqa: E731
+        fn = jax.vmap(sig, in_axes=(0, None, None, None))  # over time
+        return (fn if axes is None else jax.vmap(fn, in_axes=axes))(xs, gains, nominal, task)
 
 
 def _same_values(a, b) -> bool:

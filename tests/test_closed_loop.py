@@ -98,8 +98,8 @@ def paper_dynamic(request):
 
 @pytest.fixture(scope="module")
 def nhnh_kinematic():
-    """(nh,nh) in kinematic mode, 3 s at dt = 1e-3, saved every 0.01 s; run with new gains reuses it."""
-    return jaxmm.Simulator("nhnh", t_final=3.0, dt=DT, mode="kinematic", save_dt=0.01)
+    """(nh,nh) in kinematic mode, 3 s at dt = 1e-3, saved every 0.005 s; runs with new gains reuse it."""
+    return jaxmm.Simulator("nhnh", t_final=3.0, dt=DT, mode="kinematic", save_dt=0.005)
 
 
 # --- 1. rollouts against scipy ---------------------------------------------------------------
@@ -114,6 +114,28 @@ def test_dynamic_rollout_matches_dop853(paper_dynamic):
     np.testing.assert_allclose(res.state[i5], ref, rtol=0, atol=1e-7)
 
 
+@pytest.mark.slow
+def test_20s_rollout_matches_dop853(paper_dynamic):
+    """The whole 20 s horizon of the paper scenarios against DOP853 (nhnh's takes 40-75 s in scipy)."""
+    sim, res, _ = paper_dynamic
+    ref = dop853(sim.system.name, sim.system.paper_state(), 20.0)
+    # Measured 3.1e-9 (nhnh) and 1.2e-11 (nhh): as at 5 s (the loops contract).
+    np.testing.assert_allclose(res.state[-1], ref, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("paper_dynamic", ["nhh"], indirect=True)
+def test_alternative_coriolis_changes_the_closed_loop(paper_dynamic):
+    """MODEL.md section 4: at the (nh,h) paper gains the 3 s end states of the two factorizations
+    (both with C_K) differ by up to 3.5 (rad/s), since the controller uses C* + C_K."""
+    sim, res, _ = paper_dynamic
+    alt = jaxmm.Simulator("nhh", t_final=3.0, dt=DT, coriolis="alternative").run()
+    (i3,) = np.flatnonzero(np.isclose(res.t, 3.0, rtol=0, atol=1e-9))
+    diff = np.abs(alt.state[-1] - res.state[i3])
+    # MODEL.md gives one decimal (measured 3.543, in th3dot).
+    assert diff.max() == pytest.approx(3.5, abs=0.05), diff
+    assert jaxmm.NHH.state_names[int(np.argmax(diff))] == "th3dot"
+
+
 def test_kinematic_rollout_matches_dop853(nhnh_kinematic):
     sim = nhnh_kinematic
     res = sim.run()
@@ -123,8 +145,12 @@ def test_kinematic_rollout_matches_dop853(nhnh_kinematic):
     np.testing.assert_allclose(res.state[0], x0, rtol=0, atol=1e-15)
     assert np.max(np.abs(res.state[0, 7:])) > 0.1
     ref = dop853("nhnh", x0, 3.0, mode="kinematic")
-    # Positions q (the velocity slots only carry zeta_r): measured 3e-11 against DOP853 at 1e-11.
+    # Positions q: measured 1.5e-12 against DOP853 at rtol = atol = 1e-11.
     np.testing.assert_allclose(res.state[-1, :7], ref[:7], rtol=0, atol=1e-8)
+    # The velocity slots carry zeta_r, advanced with its exact derivative: still zeta_r(q(T)).
+    q, _, c = system.split(jnp.asarray(res.state[-1]))
+    zr = system.reference(q, c, sc.gains, sc.nominal, sc.task)[0]
+    np.testing.assert_allclose(res.state[-1, 7:], zr, rtol=0, atol=1e-8)  # measured 1.4e-13
 
 
 # --- 2. RK4 order ---------------------------------------------------------------------------
@@ -146,8 +172,8 @@ def test_rk4_fourth_order_on_closed_loop():
     ends = np.stack([np.asarray(roll(dt))[i] for dt, i in zip(dts, idx, strict=True)])
     ref = dop853("nhh", sc.x0, T, tol=1e-13)
     errs = np.max(np.abs(ends - ref), axis=1)
-    # Measured errors 7.8e-7 ... 1.9e-10: the smallest is still ~100x above the DOP853
-    # reference's own error (~1e-12) and far above round-off, so the fit sees truncation error.
+    # Measured errors 7.8e-7 ... 1.9e-10: the smallest is still ~60x above the DOP853 reference's
+    # own error (it moves by 3e-12 from rtol 1e-12 to 1e-13) and far above round-off.
     assert errs[-1] > 2e-11, errs
     assert np.all(np.isfinite(errs)) and np.all(np.diff(errs) < 0), errs
     slope = np.polyfit(np.log(dts), np.log(errs), 1)[0]
@@ -198,8 +224,8 @@ def test_samson_V1_decreases_at_rate_k3_theta2(name, path_name):
 
     dV1, expected, V1, V1_core = jax.jit(jax.vmap(rates))(X)
     np.testing.assert_allclose(V1_core, V1, rtol=1e-12, atol=1e-14)  # the core's V1 is the same function
-    assert np.min(np.abs(expected)) > 1e-3  # the identity is not checked at 0 = 0
-    # Both sides are O(1): measured agreement ~1e-15; 1e-11 allows for the Frenet terms' round-off.
+    assert np.median(np.abs(expected)) > 0.1  # the identity is not checked at 0 = 0
+    # Both sides are O(1) (median 5): measured agreement <= 5.3e-15; 1e-11 leaves room for round-off.
     np.testing.assert_allclose(dV1, expected, rtol=1e-11, atol=1e-12)
 
 
@@ -213,8 +239,8 @@ def test_V1_along_kinematic_trajectory(nhnh_kinematic):
     V1 = 0.5 * gains.k2 * np.asarray(l) ** 2 + 0.5 * np.asarray(th) ** 2
     integral = cumulative_simpson(-gains.k3 * np.asarray(th) ** 2, x=res.t, initial=0.0)
     assert V1[0] - V1[-1] > 0.5  # it decreases by O(1) over the 3 s
-    # Simpson on the 0.01 s save grid (error ~h^4 ~ 1e-8 for these O(1)-per-second signals)
-    # plus RK4's ~1e-10: measured 3e-9.
+    # Simpson's rule on the 0.005 s save grid dominates: measured 5.3e-9 (8.4e-8 on a 0.01 s grid,
+    # the h^4 scaling of quadrature error; RK4's own error is ~1e-12).
     np.testing.assert_allclose(V1 - V1[0], integral, rtol=0, atol=1e-7)
 
 
@@ -232,8 +258,8 @@ def test_arm_errors_decay_as_matrix_exponential(nhnh_kinematic, Lam):
     np.testing.assert_allclose(np.stack([sig["l_m"], sig["theta_m_err"]], axis=-1), xi, rtol=0, atol=1e-13)
     ref = np.stack([scipy.linalg.expm(-Lam * t) @ xi[0] for t in res.t])
     assert np.max(np.abs(xi[0])) > 0.05 and np.max(np.abs(ref[-1])) > 1e-4  # a decay still visible at 3 s
-    # RK4 at dt = 1e-3 on rates up to ~3.5 /s: measured 1.5e-13 max abs; 1e-10 bounds RK4's
-    # truncation error for these rates (it would be ~1e-9 at dt = 1e-2).
+    # RK4 at dt = 1e-3 on this linear decay (rates up to 3.2 /s): measured 1.4e-14 max abs;
+    # 1e-10 leaves room for round-off while far below the O(1e-4) a wrong Lambda would leave.
     np.testing.assert_allclose(xi, ref, rtol=0, atol=1e-10)
 
 
@@ -251,8 +277,17 @@ def _random_states(name, n, seed=0):
     return jnp.asarray(X)
 
 
-def _VE_rates(name, coriolis, correction, n=12):
-    """(dV_E/dt by jvp along the closed-loop xdot, -E^T K E, V_E, the core's V_E) at n random states."""
+FACTORIZATIONS = (("christoffel", True), ("alternative", True), ("christoffel", False), ("alternative", False))
+
+
+@functools.cache
+def VE_rates(name, n=12):
+    """dV_E/dt by jvp of V_E along the closed-loop xdot for each (coriolis, correction) in
+    FACTORIZATIONS (n, 4), -E^T K E (n,), V_E and the core's signals()["V_E"] (n,), at n random states.
+
+    V_E(x) = 1/2 E^T Q*(q) E with E(x) = zeta - zeta_r(q, c) (paper (34), (39)); exact model
+    (plant == nominal). One compile per system for all four closed loops.
+    """
     system, sc = jaxmm.get_system(name), jaxmm.scenario(name)
     gains, p, task = sc.gains, sc.plant, sc.task
     K = system.K_diag(gains)
@@ -263,30 +298,32 @@ def _VE_rates(name, coriolis, correction, n=12):
         return 0.5 * E @ system.reduced(q, zeta, p).Qs @ E, E
 
     def one(x):
-        xdot = system.rhs(x, gains, p, p, task, mode="dynamic", coriolis=coriolis, correction=correction)[0]
-        (V, E), (dV, _) = jax.jvp(VE, (x,), (xdot,))
-        return dV, -E @ (K * E), V, system.signals(x, gains, p, task, coriolis)["V_E"]
+        (V, E), lin = jax.linearize(VE, x)
+        rhs = lambda cor, corr: system.rhs(x, gains, p, p, task, mode="dynamic", coriolis=cor, correction=corr)[0]
+        dV = jnp.stack([lin(rhs(cor, corr))[0] for cor, corr in FACTORIZATIONS])
+        return dV, -E @ (K * E), V, system.signals(x, gains, p, task)["V_E"]
 
     return [np.asarray(a) for a in jax.jit(jax.vmap(one))(_random_states(name, n))]
 
 
-@pytest.mark.parametrize("coriolis", ["christoffel", "alternative"])
+@pytest.mark.parametrize("coriolis, correction", FACTORIZATIONS[:3])
 @pytest.mark.parametrize("name", SYSTEMS)
-def test_VE_derivative_is_minus_ETKE(name, coriolis):
-    dV, expected, V, V_core = _VE_rates(name, coriolis, correction=True)
+def test_VE_derivative_is_minus_ETKE(name, coriolis, correction):
+    """With C_K (paper (32), (38)) for both factorizations, and without it for Christoffel's C (C_K = 0)."""
+    dV, expected, V, V_core = VE_rates(name)
     np.testing.assert_allclose(V_core, V, rtol=1e-12)
     assert np.all(expected < -1.0)  # states with a sizeable velocity error
-    # Exact model: an algebraic identity, measured to ~1e-15 relative (|E^T K E| up to ~2e4 for
-    # nhnh's K = 100); 1e-10 relative is far below the negative control's 3e-3.
-    np.testing.assert_allclose(dV, expected, rtol=1e-10)
+    # Exact model: an algebraic identity, measured to ~3e-16 relative (|E^T K E| up to ~2e4 for
+    # nhnh's K = 100); 1e-10 relative is far below the negative control's >= 5e-3.
+    np.testing.assert_allclose(dV[:, FACTORIZATIONS.index((coriolis, correction))], expected, rtol=1e-10)
 
 
 @pytest.mark.parametrize("name", SYSTEMS)
 def test_VE_identity_needs_CK_for_alternative_coriolis(name):
     """Negative control (paper Property 1): the alternative C* without C_K breaks the identity."""
-    dV, expected, _, _ = _VE_rates(name, "alternative", correction=False)
-    rel = np.max(np.abs(dV - expected) / np.abs(expected))
-    # Measured: 3e-3 (nhnh, where K = 100 dominates) and 0.69 (nhh); the identity holds to 1e-15.
+    dV, expected, _, _ = VE_rates(name)
+    rel = np.max(np.abs(dV[:, FACTORIZATIONS.index(("alternative", False))] - expected) / np.abs(expected))
+    # Measured: 5.4e-3 (nhnh, where K = 100 dominates) and 0.87 (nhh); the identity holds to 1e-15.
     assert rel > 1e-4, rel
 
 
@@ -303,13 +340,14 @@ def test_paper_scenario_20s(paper_dynamic, record_property):
     assert l[0] == pytest.approx(1.2928932188134525, abs=1e-12)  # 2 - sqrt2/2
     i_max = int(np.argmax(l))
     # After the initial excursion (measured max 2.52 at 2.46 s (nhnh), 1.34 at 2.16 s (nhh)) l
-    # decreases monotonically (largest saved step-to-step change measured -4e-7 / -7.5e-7) ...
+    # decreases monotonically (largest saved step-to-step change measured -7.5e-7 / -4.0e-7) ...
     assert res.t[i_max] < 5.0
     assert np.all(np.diff(l[i_max:]) <= 1e-12)
     # ... to well below its initial value (measured 0.41 (nhnh), 0.53 (nhh) at 20 s).
     assert l[-1] < 0.5 * l[0]
     if sim.system.name == "nhnh":
-        # The arm's Frenet errors converge exponentially (K = 100, Lambda = 2I): measured ~5e-14 at 20 s.
+        # The arm's Frenet errors converge exponentially (K = 100, Lambda = 2I): measured 2.4e-14 and
+        # 5.0e-14 at 20 s.
         assert abs(sig["l_m"][-1]) < 1e-6 and abs(sig["theta_m_err"][-1]) < 1e-6
         assert not int(d.flags) & diagnostics.FRENET_ARM
     # Reported, not asserted: the RTR arm (nh,h) may pass sin th3 = 0 with the paper's small K2
