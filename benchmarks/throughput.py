@@ -1,6 +1,6 @@
 """Rollout throughput of jaxmm against baselines (issue: performance).
 
-    .venv/bin/python benchmarks/throughput.py [--steps 500] [--batches 1,256,4096] [--repeats 5]
+    .venv/bin/python benchmarks/throughput.py [--steps 100] [--batches 1,256,4096] [--repeats 3]
                                               [--systems nhnh,nhh] [--modes dynamic,kinematic]
                                               [--dtypes float64,float32] [--baselines] [--out FILE.json]
 
@@ -138,9 +138,9 @@ def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         return _child(sys.argv[2:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--batches", default="1,256,4096")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--systems", default="nhnh,nhh")
     ap.add_argument("--modes", default="dynamic,kinematic")
     ap.add_argument("--dtypes", default="float64,float32")
