@@ -62,6 +62,8 @@ class Accumulator:
     lyap_increases: jax.Array  # int32
     lyap_peak_increase: jax.Array  # largest V_{n+1} - V_n seen
     max_lam_dt: jax.Array
+    first_unresolved: jax.Array  # int32, first step with |lambda dt| > RK4_STABILITY_BOUND (-1: never)
+    first_blowup: jax.Array  # int32, first step with an error > diverge_factor * max(initial error, tol) (-1: never)
 
 
 def init(n_tau: int, dtype) -> Accumulator:
@@ -71,6 +73,7 @@ def init(n_tau: int, dtype) -> Accumulator:
         last_above=jnp.full(2, -1, jnp.int32), ls=jnp.zeros((5, 2), dtype),
         lyap0=jnp.array(jnp.nan, dtype), lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
         lyap_peak_increase=jnp.array(-jnp.inf, dtype), max_lam_dt=jnp.zeros((), dtype),
+        first_unresolved=jnp.array(-1, jnp.int32), first_blowup=jnp.array(-1, jnp.int32),
     )  # fmt: skip
 
 
@@ -83,11 +86,15 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
     tt = jnp.where(in_fit, t - t_tail, 0.0)  # centred on the tail start: keeps the sums well scaled
     w = in_fit.astype(err.dtype)
     ls = acc.ls + jnp.stack([w, w * tt, w * tt**2, w * y, w * tt * y])
+    err0 = jnp.where(step == 0, err, acc.err0)
+    unresolved = info.stiffness * dt > RK4_STABILITY_BOUND
+    blown = jnp.any(~(err <= cfg.diverge_factor * jnp.maximum(err0, cfg.tol)))  # NaN counts as blown up
+    first = lambda prev, now: jnp.where((prev < 0) & now, step, prev).astype(jnp.int32)  # noqa: E731
     dV = info.lyapunov - acc.lyap_prev
     increased = jnp.isfinite(dV) & (dV > cfg.lyapunov_tol * (1.0 + jnp.abs(acc.lyap_prev)))
     return Accumulator(
         diag=_diag.update(acc.diag, step, x, info, singular_tol=singular_tol, frenet_tol=frenet_tol),
-        err0=jnp.where(step == 0, err, acc.err0),
+        err0=err0,
         err_final=err,
         err_peak=jnp.fmax(acc.err_peak, err),
         last_above=jnp.where(~(err <= cfg.tol), step, acc.last_above).astype(jnp.int32),
@@ -97,6 +104,8 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
         lyap_increases=acc.lyap_increases + increased.astype(jnp.int32),
         lyap_peak_increase=jnp.fmax(acc.lyap_peak_increase, jnp.where(jnp.isfinite(dV), dV, -jnp.inf)),
         max_lam_dt=jnp.fmax(acc.max_lam_dt, info.stiffness * dt),
+        first_unresolved=first(acc.first_unresolved, unresolved),
+        first_blowup=first(acc.first_blowup, blown),
     )
 
 
@@ -134,8 +143,14 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     flagged_outcome = jnp.where(
         t_singular == earliest, SINGULAR, jnp.where(t_frenet == earliest, LEFT_FRENET, DIVERGED)
     )
+    # Unresolved only if the step became too stiff for RK4 while the solution was
+    # still sane: a genuine divergence drives the stiffness estimate up too, but
+    # only after the errors have blown up (or the state has gone non-finite).
+    t_unres = jnp.where(acc.first_unresolved >= 0, acc.first_unresolved, big)
+    t_blow = jnp.where(acc.first_blowup >= 0, acc.first_blowup, big)
+    unresolved = (t_unres < big) & (t_unres <= jnp.minimum(t_blow, earliest))
     outcome = jnp.where(
-        acc.max_lam_dt > RK4_STABILITY_BOUND,
+        unresolved,
         UNRESOLVED,
         jnp.where(
             earliest < big, flagged_outcome, jnp.where(converged, CONVERGED, jnp.where(blown, DIVERGED, NOT_CONVERGED))

@@ -16,7 +16,7 @@ def make_simulator(spec: SweepSpec) -> Simulator:
     """The summaries-only simulator of a sweep (no trajectory is kept)."""
     return Simulator(spec.system, t_final=spec.t_final, dt=spec.dt, mode=spec.mode, save_dt=None,
                      coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
-                     dtype=spec.dtype)  # fmt: skip
+                     frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype)  # fmt: skip
 
 
 def run_chunk(spec: SweepSpec, sim: Simulator, i: int) -> dict:

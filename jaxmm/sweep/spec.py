@@ -14,6 +14,8 @@ Format (every key optional unless marked)::
     coriolis = "christoffel"   # or "alternative"
     correction = true          # the dynamic controller adds C_K
     dtype = "float64"          # or "float32"
+    frenet_tol = 0.0           # 1 - c l at or below this counts as leaving Frenet validity
+    singular_tol = 1e-6        # rcond of K_l or J below this counts as singular
 
     [summary]                  # jaxmm.summaries.SummaryConfig fields
     tol = 1e-3
@@ -57,7 +59,8 @@ from ..summaries import SummaryConfig
 from ..systems import MODES, SYSTEMS, get_system
 
 TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
-SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype"}
+SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
+              "frenet_tol", "singular_tol"}  # fmt: skip
 AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
 MC_KEYS = {"samples", "seed", "box"}
 SAMPLE_DIM = "sample"
@@ -101,6 +104,8 @@ class SweepSpec:
     coriolis: str = "christoffel"
     correction: bool = True
     dtype: str = "float64"
+    frenet_tol: float = 0.0
+    singular_tol: float = 1e-6
     summary: SummaryConfig = SummaryConfig()
     fixed: dict = dataclasses.field(default_factory=dict)
     axes: tuple = ()
@@ -152,6 +157,11 @@ class SweepSpec:
             if name.startswith("Lambda_"):
                 i = int(name[-1]) - 1
                 return float(base.gains.Lambda[i, i])
+            if np.ndim(getattr(base.gains, name, 0.0)) != 0:
+                raise InputError(
+                    f"{self._where()}axis {key!r}: relative = true needs a scalar key; {key} is a matrix "
+                    "(use gains.Lambda_1 / gains.Lambda_2, or give absolute values)"
+                )
             return float(np.asarray(getattr(base.gains, name)))
         if group in ("plant", "params"):
             return float(getattr(base.plant, name))
@@ -288,6 +298,10 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         if not isinstance(sw["correction"], bool):
             _err(where, f"[sweep] correction must be true or false, got {sw['correction']!r}")
         kw["correction"] = sw["correction"]
+    if "frenet_tol" in sw:
+        kw["frenet_tol"] = float(_number(where, "[sweep] frenet_tol", sw["frenet_tol"]))
+    if "singular_tol" in sw:
+        kw["singular_tol"] = float(_number(where, "[sweep] singular_tol", sw["singular_tol"], positive=True))
     if "dtype" in sw:
         kw["dtype"] = _choice(where, "[sweep] dtype", sw["dtype"], ("float64", "float32"))
 
@@ -316,6 +330,8 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         _check_keys(where, "montecarlo", mc, MC_KEYS)
         n = _number(where, "[montecarlo] samples", mc.get("samples"), positive=True, integer=True)
         seed = _number(where, "[montecarlo] seed", mc.get("seed", 0), integer=True)
+        if seed < 0:
+            _err(where, f"[montecarlo] seed must be a non-negative integer, got {seed!r}")
         box = mc.get("box")
         if not isinstance(box, dict) or not box:
             _err(where, "[montecarlo.box] must give at least one \"KEY\" = [lo, hi]")
