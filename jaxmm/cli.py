@@ -383,8 +383,9 @@ def cmd_sweep(args, argv) -> int:
     if args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out}: exists and is not a directory")
     log = _Progress(args.quiet)
+    step = f"dt = auto (<= {spec.dt_max:g})" if spec.dt == "auto" else f"dt <= {spec.dt:g}"
     log.say(f"sweep {args.file}: {spec.n_runs} rollouts of {spec.system} ({spec.mode}) in {spec.n_chunks} chunks "
-            f"of {spec.chunk_size}, {spec.t_final:g} s at dt <= {spec.dt:g}")  # fmt: skip
+            f"of {spec.chunk_size}, {spec.t_final:g} s at {step}")  # fmt: skip
     try:
         store = run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet)
     except KeyboardInterrupt:

@@ -27,7 +27,7 @@ from .diagnostics import Diagnostics
 from .errors import InputError
 from .integrate import rollout
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
-from .summaries import SummaryConfig
+from .summaries import RK4_STABILITY_BOUND, SummaryConfig
 from .systems import MODES, System, get_system
 
 _ARGS = ("x0", "gains", "plant", "nominal", "task")
@@ -158,6 +158,7 @@ class Simulator:
         self.n_traces = 0  # incremented each time the rollout is traced (compiled)
         self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model"))
         self._signals_jitted = jax.jit(self._signals_batched, static_argnames="axes")
+        self._stiffness_jitted = jax.jit(self._stiffness_batched, static_argnames="in_axes")
 
     # --- defaults and validation -----------------------------------------------
     def templates(self):
@@ -227,6 +228,23 @@ class Simulator:
             summary={k: np.asarray(v) for k, v in metrics.items()}, inputs=args, batch_size=size, dt=self.dt,
         )  # fmt: skip
 
+    def stiffness(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> np.ndarray:
+        """The closed loop's stiffness estimate (StepInfo.stiffness, 1/s) at the rollouts' initial states.
+
+        stiffness * dt is the |lambda dt| RK4 meets at t = 0; shape (B,) or ().
+        """
+        args, in_axes, _ = self.prepare(x0, gains, plant, nominal, task)
+        return np.asarray(self._stiffness_jitted(**args, in_axes=in_axes))
+
+    def _stiffness_batched(self, x0, gains, plant, nominal, task, in_axes):
+        def one(x0, g, p, n, tk):
+            x = self.system.initial_state(x0, g, n, tk, self.mode)
+            return self.system.rhs(x, g, p, n, tk, mode=self.mode, coriolis=self.coriolis,
+                                   correction=self.correction)[1].stiffness  # fmt: skip
+
+        fn = one if all(a is None for a in in_axes) else jax.vmap(one, in_axes=in_axes)
+        return fn(x0, gains, plant, nominal, task)
+
     def signals(self, result: Result) -> dict[str, np.ndarray]:
         """The system's error signals and Lyapunov functions along a result's saved states.
 
@@ -244,6 +262,23 @@ class Simulator:
         sig = lambda x, g, n, tk: self.system.signals(x, g, n, tk, self.coriolis)  # noqa: E731
         fn = jax.vmap(sig, in_axes=(0, None, None, None))  # over time
         return (fn if axes is None else jax.vmap(fn, in_axes=axes))(xs, gains, nominal, task)
+
+
+def dt_classes(stiffness, dt_max: float, safety: float, k_max: int = 12) -> np.ndarray:
+    """Step classes for ``dt = "auto"``: k >= 0 per rollout, the step being dt_max / 2**k.
+
+    k is the smallest with stiffness * dt <= safety * RK4_STABILITY_BOUND
+    (the bound is |lambda dt| ~ 2.78 on the real axis); a non-finite
+    stiffness gets k_max. Halving keeps the classes few, so rollouts whose
+    gains differ by orders of magnitude run in a handful of groups instead of
+    all at the smallest step.
+    """
+    lam = np.asarray(stiffness, dtype=float)
+    need = safety * RK4_STABILITY_BOUND / np.maximum(lam, 1e-300)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.ceil(np.log2(dt_max / need))
+    k = np.where(np.isfinite(lam) & np.isfinite(k), np.clip(k, 0, k_max), k_max)
+    return k.astype(int)
 
 
 def _same_values(a, b) -> bool:

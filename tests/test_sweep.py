@@ -189,9 +189,9 @@ def count_chunks(monkeypatch):
     """The chunk indices run_chunk computes (appended in order)."""
     calls, real = [], sweep_run.run_chunk
 
-    def counting(spec, sim, i):
+    def counting(spec, sim, i, *rest):
         calls.append(i)
-        return real(spec, sim, i)
+        return real(spec, sim, i, *rest)
 
     monkeypatch.setattr(sweep_run, "run_chunk", counting)
     return calls
@@ -605,7 +605,7 @@ BAD_SPECS = [
     ("box key unknown", SWEEP + _mc('"x0.foo" = [0.0, 1.0]'), ["x0.foo", "montecarlo"]),
     ("samples = 0", SWEEP + _mc(head="samples = 0"), ["[montecarlo] samples", "positive"]),
     ("seed negative", SWEEP + _mc(head="samples = 3\nseed = -1"), ["[montecarlo] seed"]),
-    ('dt = "auto"', SWEEP + 'dt = "auto"\n' + AXIS, ["[sweep] dt", "auto"]),
+    ('dt = "fast"', SWEEP + 'dt = "fast"\n' + AXIS, ["[sweep] dt", "auto"]),
     ("tail_start = 1", SWEEP + "[summary]\ntail_start = 1.0\n" + AXIS, ["tail_start"]),
 ]
 
@@ -933,6 +933,8 @@ def test_chunks_cover_every_run_once(n_runs, chunk):
 
     class Recorder:
         """Stands in for the Simulator: records the batch, returns each run's K2 as a metric."""
+
+        dt = 1e-3  # the step a Simulator reports (run_chunk records it per run)
 
         def __init__(self):
             self.batches = []

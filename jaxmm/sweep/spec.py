@@ -9,7 +9,9 @@ Format (every key optional unless marked)::
     mode = "dynamic"           # or "kinematic"
     scenario = "paper"
     t_final = 20.0             # seconds
-    dt = 1e-3                  # largest RK4 step; "auto" is reserved (not available yet)
+    dt = 1e-3                  # largest RK4 step, or "auto": per rollout from its stiffness (below)
+    dt_max = 1e-2              # with dt = "auto": the largest step; classes are dt_max / 2^k
+    dt_safety = 0.7            # with dt = "auto": aim at |lambda dt| <= dt_safety * 2.78
     chunk_size = 256           # rollouts per compiled batch
     coriolis = "christoffel"   # or "alternative"
     correction = true          # the dynamic controller adds C_K
@@ -60,7 +62,7 @@ from ..systems import MODES, SYSTEMS, get_system
 
 TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
 SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
-              "frenet_tol", "singular_tol"}  # fmt: skip
+              "frenet_tol", "singular_tol", "dt_max", "dt_safety"}  # fmt: skip
 AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
 MC_KEYS = {"samples", "seed", "box"}
 SAMPLE_DIM = "sample"
@@ -99,7 +101,9 @@ class SweepSpec:
     mode: str = "dynamic"
     scenario: str = "paper"
     t_final: float = 20.0
-    dt: float = 1e-3
+    dt: float | str = 1e-3  # seconds, or "auto"
+    dt_max: float = 1e-2
+    dt_safety: float = 0.7
     chunk_size: int = 256
     coriolis: str = "christoffel"
     correction: bool = True
@@ -288,8 +292,16 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         kw["t_final"] = float(_number(where, "[sweep] t_final", sw["t_final"], positive=True))
     if "dt" in sw:
         if sw["dt"] == "auto":
-            _err(where, "[sweep] dt = \"auto\" is not available yet; give a number of seconds")
-        kw["dt"] = float(_number(where, "[sweep] dt", sw["dt"], positive=True))
+            kw["dt"] = "auto"
+        elif isinstance(sw["dt"], str):
+            _err(where, f"[sweep] dt must be a positive number of seconds or \"auto\", got {sw['dt']!r}")
+        else:
+            kw["dt"] = float(_number(where, "[sweep] dt", sw["dt"], positive=True))
+    for key in ("dt_max", "dt_safety"):
+        if key in sw:
+            kw[key] = float(_number(where, f"[sweep] {key}", sw[key], positive=True))
+    if kw.get("dt_safety", 0.7) > 1.0:
+        _err(where, f"[sweep] dt_safety must be in (0, 1], got {kw['dt_safety']!r}")
     if "chunk_size" in sw:
         kw["chunk_size"] = _number(where, "[sweep] chunk_size", sw["chunk_size"], positive=True, integer=True)
     if "coriolis" in sw:

@@ -173,7 +173,7 @@ class SweepStore:
 def _metric_names():
     return ("initial_error", "final_error", "peak_error", "settling_time", "rate", "outcome", "flags",
             "lyapunov_increase_fraction", "lyapunov_peak_increase", "lyapunov0", "max_lam_dt", "max_kl_norm",
-            "min_rcond", "min_margin_platform", "min_margin_arm", "peak_tau")  # fmt: skip
+            "min_rcond", "min_margin_platform", "min_margin_arm", "peak_tau", "dt")  # fmt: skip
 
 
 def open_results(out_dir, *, allow_incomplete: bool = False):
