@@ -105,17 +105,14 @@ class _NHH(System):
         """Error signals and Lyapunov functions at state x (dict of arrays)."""
         q, zeta, c = self.split(x)
         fr = frenet(task.platform_path, q[:2], q[2])
-        zr, _, _ = self.reference(q, c, g, nominal, task)
+        zr, _, info = self.reference(q, c, g, nominal, task)
         e_p, _ = self.arm_errors(q[3:6], c[0], nominal, task)
         E = zeta - zr
-        Qs = self.reduced(q, zeta, nominal, coriolis).Qs
-        e_s = c[0] - task.s_max
-        V1 = 0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2
-        VE = 0.5 * E @ Qs @ E
-        W = V1 + VE + 0.5 * c[1] ** 2 + 0.5 * task.gamma(c[0]) * g.Km * e_s**2 + g.K2 * e_p @ e_p  # (34)
+        VE = 0.5 * E @ self.reduced(q, zeta, nominal, coriolis).Qs @ E
         return dict(
             l=fr.l, theta_err=fr.theta, s_platform=fr.s, margin_platform=fr.margin,
-            e_x=e_p[0], e_y=e_p[1], e_z=e_p[2], e_s=e_s, E=E, V1=V1, V_E=VE, lyapunov=W,
+            e_x=e_p[0], e_y=e_p[1], e_z=e_p[2], e_s=c[0] - task.s_max, E=E,
+            V1=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2, V_E=VE, lyapunov=info["V_kin"] + VE,  # (34)
         )  # fmt: skip
 
 

@@ -92,19 +92,17 @@ class _NHNH(System):
         """
         q, zeta, c = self.split(x)
         fr = frenet(task.platform_path, q[:2], q[2])
-        zr, _, _ = self.reference(q, c, g, nominal, task)
-        _, xi_m, K_l, fa = frenet_arm_control(q[3:7], nominal, task.arm_path, g.Lambda)
+        zr, _, info = self.reference(q, c, g, nominal, task)
+        _, xi_m, _, fa = frenet_arm_control(q[3:7], nominal, task.arm_path, g.Lambda)
         p_ee, _ = self.mechanism.end_effector(q[3:7], nominal)
         e = p_ee - task.arm_path.position(fa.s)
         E = zeta - zr
-        Qs = self.reduced(q, zeta, nominal, coriolis).Qs
-        V1 = 0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2
-        VE = 0.5 * E @ Qs @ E
+        VE = 0.5 * E @ self.reduced(q, zeta, nominal, coriolis).Qs @ E
         return dict(
             l=fr.l, theta_err=fr.theta, s_platform=fr.s, margin_platform=fr.margin,
             l_m=xi_m[0], theta_m_err=xi_m[1], s_m=fa.s, margin_arm=fa.margin, e_x=e[0], e_z=e[1],
-            E=E, V1=V1, V_E=VE, lyapunov=V1 + 0.5 * xi_m @ xi_m + VE,
-            kl_norm=conditioning(K_l)[1],
+            E=E, V1=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2, V_E=VE, lyapunov=info["V_kin"] + VE,  # (39)
+            kl_norm=info["kl_norm"],
         )  # fmt: skip
 
 
