@@ -5,6 +5,8 @@
                    [--set KEY=VALUE ...] --out DIR
     jaxmm sweep FILE.toml --out DIR [--resume] [--no-report]
     jaxmm report DIR
+    jaxmm tune --system S --gains gains.k3,... --out DIR      (see jaxmm.tune)
+    jaxmm conditions --system S [--conditions k3,K1,...] --out DIR   (see jaxmm.conditions)
 
 ``simulate`` runs one rollout and writes, in DIR: ``trajectory.npz`` (``t``,
 ``state``, ``tau``, ``state_names``, ``tau_names`` and every error signal of
@@ -445,6 +447,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_simulate(sub)
     _add_sweep(sub)
+    from . import conditions, tune  # edges with their own parsers; imported here, not at module import
+
+    tune.add_parser(sub)
+    conditions.add_parser(sub)
     return parser
 
 

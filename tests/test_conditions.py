@@ -1,0 +1,212 @@
+"""Empirical boundaries vs the sufficient conditions (jaxmm.conditions): the boundary finder on a
+scalar system, Kmax sampling against brute force on a 2-D slice, and one tiny study end to end
+through the ``conditions`` command (one compilation, about 20 s on 2 shared cores)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import xarray as xr
+
+from jaxmm import NHNH, InputError
+from jaxmm import conditions as C
+
+# --- the boundary finder -------------------------------------------------------------
+
+
+def _scalar_all_converge(g, x0s, t_final=2.0, dt=0.01):
+    """xdot = (1 - g) x by RK4 from every x0: does |x| decay for all of them?"""
+    a = 1.0 - g
+    x = np.array(x0s, dtype=float)
+    for _ in range(int(round(t_final / dt))):
+        k1 = a * x
+        k2 = a * (x + 0.5 * dt * k1)
+        k3 = a * (x + 0.5 * dt * k2)
+        k4 = a * (x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return bool(np.all(np.abs(x) < np.abs(x0s)))
+
+
+def test_boundary_recovers_scalar_threshold():
+    gains = np.geomspace(0.1, 10.0, 12)  # 1 is not a grid value
+    x0s = np.array([-2.0, 0.3, 1.5])
+    flags = [_scalar_all_converge(g, x0s) for g in gains]
+    b = C.empirical_boundary(gains, flags)
+    assert b.found and b.monotone
+    assert b.lower < 1.0 <= b.value
+    i = int(np.searchsorted(gains, b.value))
+    assert b.value == pytest.approx(gains[i]) and b.lower == pytest.approx(gains[i - 1])
+    assert b.uncertainty == pytest.approx(gains[i] - gains[i - 1])
+    # unsorted input gives the same answer
+    perm = np.random.default_rng(1).permutation(len(gains))
+    b2 = C.empirical_boundary(gains[perm], np.asarray(flags)[perm])
+    assert (b2.value, b2.lower) == (b.value, b.lower)
+
+
+def test_boundary_special_cases():
+    g = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    nm = C.empirical_boundary(g, [False, True, False, True, True])  # non-monotone
+    assert nm.found and not nm.monotone and (nm.lower, nm.value, nm.uncertainty) == (3.0, 4.0, 1.0)
+    never = C.empirical_boundary(g, [False] * 5)
+    assert not never.found and never.value is None and "not found" in never.note
+    top_fails = C.empirical_boundary(g, [False, True, True, True, False])
+    assert not top_fails.found
+    every = C.empirical_boundary(g, [True] * 5)
+    assert every.found and every.value == 1.0 and every.lower is None and every.uncertainty is None
+    with pytest.raises(InputError):
+        C.empirical_boundary(g, [True, False])
+
+
+def test_converged_mask_and_kmax_along():
+    out = np.array([[0, 1, 1], [2, 1, 5]])
+    ini = np.ones((2, 3, 2))
+    fin = np.full((2, 3, 2), 0.5)
+    fin[0, 2, 1] = 2.0  # not decaying
+    rate = np.ones((2, 3, 2))
+    kl = np.array([[1.0, 7.0, np.nan], [2.0, 3.0, 4.0]])
+    ds = xr.Dataset(
+        dict(outcome=(("gains.K2", "sample"), out), initial_error=(("gains.K2", "sample", "subsystem"), ini),
+             final_error=(("gains.K2", "sample", "subsystem"), fin), rate=(("gains.K2", "sample", "subsystem"), rate),
+             max_kl_norm=(("gains.K2", "sample"), kl)),
+        coords={"gains.K2": [1.0, 10.0], "sample": [0, 1, 2], "x0.th1": ("sample", [0.1, 0.2, 0.3])},
+    )  # fmt: skip
+    assert C.converged_mask(ds, "strict").tolist() == [[True, False, False], [False, False, False]]
+    assert C.converged_mask(ds, "decay").tolist() == [[True, True, False], [False, True, False]]
+    k, at = C.kmax_along(ds)
+    assert k == 7.0 and at["gains.K2"] == 1.0 and at["sample"] == 1 and at["x0.th1"] == pytest.approx(0.2)
+    with pytest.raises(InputError):
+        C.converged_mask(ds, "loose")
+
+
+# --- Kmax over a region ------------------------------------------------------------------
+
+
+def test_kmax_region_matches_brute_force_on_a_slice():
+    params, path = NHNH.Params(), NHNH.paper_task().arm_path
+    c = np.asarray(NHNH.paper_state()[3:6])
+    hw = 0.1
+    box = np.array([[c[0] - hw, c[0] + hw], [c[1] - hw, c[1] + hw], [c[2], c[2]]])  # th3 fixed
+    kmax, at = C.estimate_kmax_region(params, path, box, 4096, seed=3)
+    assert at[2] == c[2] and np.all((at[:2] >= box[:2, 0]) & (at[:2] <= box[:2, 1]))
+    assert kmax == pytest.approx(float(C.kl_norm(jnp.asarray(at), params, path)), rel=1e-12)
+    n = 161
+    t1, t2 = np.linspace(*box[0], n), np.linspace(*box[1], n)
+    T1, T2 = np.meshgrid(t1, t2, indexing="ij")
+    th = np.stack([T1.ravel(), T2.ravel(), np.full(T1.size, c[2])], axis=1)
+    grid = np.asarray(jax.jit(jax.vmap(lambda t: C.kl_norm(t, params, path)))(jnp.asarray(th))).reshape(n, n)
+    assert np.all(np.isfinite(grid))
+    h = t1[1] - t1[0]
+    lip = max(np.abs(np.diff(grid, axis=0)).max(), np.abs(np.diff(grid, axis=1)).max()) / h  # slope bound
+    brute = grid.max()
+    # the samples cannot beat the true sup (<= grid max + lip * h), and 4096 samples in the square come
+    # within a few grid spacings of the maximiser
+    assert kmax <= brute + lip * h
+    assert kmax >= brute - lip * 5 * h
+    assert kmax > float(C.kl_norm(jnp.asarray(c), params, path))  # the slice's sup is above the centre value
+    with pytest.raises(InputError):
+        C.estimate_kmax_region(params, path, box[:2], 10)
+
+
+# --- specs, CLI, bad input ----------------------------------------------------------------
+
+
+def test_build_spec_box_around_paper_start():
+    gains = np.geomspace(0.05, 5.0, 3)
+    spec = C.build_spec("nhnh", "Lambda", gains=gains, samples=4, t_final=1.0, dt=1e-3)
+    assert spec.dims == ("gains.Lambda", "sample") and spec.shape == (3, 4) and spec.mode == "dynamic"
+    th1_lo, th1_hi = spec.montecarlo.box["x0.th1"]
+    assert th1_lo < float(NHNH.paper_state()[3]) < th1_hi
+    assert C.study_dt("nhnh", "K2", [500.0]) * 500.0 * C.STIFFNESS_PER_GAIN < 2.0
+    assert C.study_dt("nhnh", "k3", [5.0]) == C.DT_CAP
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="jaxmm")
+    sub = p.add_subparsers(dest="command", required=True)
+    C.add_parser(sub)
+    return p
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--system", "nhh", "--conditions", "K2"],  # not a Theorem 1 condition
+        ["--system", "nhnh", "--conditions", ","],
+        ["--system", "nhnh", "--points", "1"],
+        ["--system", "nhnh", "--samples", "0"],
+        ["--system", "nhnh", "--t-final", "-1"],
+        ["--system", "nhnh", "--dt", "nan"],
+    ],
+)
+def test_bad_input_rejected_before_compute(argv, tmp_path):
+    args = _parser().parse_args(["conditions", *argv, "--out", str(tmp_path / "o")])
+    with pytest.raises(InputError, match=r"--(conditions|points|samples|t-final|dt)"):
+        args.func(args)
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_input_out_is_file_and_unknown_system(tmp_path):
+    f = tmp_path / "f"
+    f.write_text("x")
+    args = _parser().parse_args(["conditions", "--system", "nhnh", "--out", str(f)])
+    with pytest.raises(InputError, match="--out"):
+        args.func(args)
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["conditions", "--system", "nhx", "--out", str(tmp_path)])
+    with pytest.raises(InputError, match="not a condition"):
+        C.condition_study("nhh", "Lambda", tmp_path / "s")
+
+
+def test_tiny_study_end_to_end_through_cli(tmp_path, capsys):
+    out = tmp_path / "cond"
+    argv = ["conditions", "--system", "nhnh", "--conditions", "K2", "--samples", "2", "--points", "3",
+            "--t-final", "0.05", "--out", str(out), "-q"]  # fmt: skip
+    args = _parser().parse_args(argv)
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    fig, md, js = out / "condition_K2.png", out / "conditions.md", out / "conditions.json"
+    for p in (fig, md, js):
+        assert p.is_file() and p.stat().st_size > 0 and str(p) in printed
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (row,) = json.loads(js.read_text())
+    assert row["gain"] == "K2" and len(row["gains"]) == 3 and len(row["fraction_converged"]) == 3
+    assert row["kmax_along"] > 0 and row["kmax_region"] >= row["kmax_along"] * 0.5
+    assert row["theoretical_bound"] == pytest.approx(0.5 * row["kmax_along"] ** 2)
+    assert "gains.K2" in row["kmax_along_at"] and len(row["kmax_region_at"]) == 3
+    assert all(0.0 <= f <= 1.0 for f in row["lyapunov_increase_fraction"])
+    assert isinstance(row["increases_only_where_violated"], bool)
+    assert math.isfinite(row["dt"]) and row["dt"] * max(row["gains"]) * C.STIFFNESS_PER_GAIN < 2.0
+    assert "K2 > Kmax^2/2" in md.read_text()
+    # a second run into the same directory is refused, naming --out
+    with pytest.raises(InputError, match="--out"):
+        args.func(args)
+
+
+def test_converged_mask_per_subsystem():
+    out = np.array([[1, 1]])
+    ini = np.ones((1, 2, 2))
+    fin = np.array([[[0.5, 2.0], [2.0, 0.5]]])  # sample 0: platform decays, arm grows; sample 1: the reverse
+    ds = xr.Dataset(
+        dict(outcome=(("g", "sample"), out), initial_error=(("g", "sample", "subsystem"), ini),
+             final_error=(("g", "sample", "subsystem"), fin), rate=(("g", "sample", "subsystem"), np.ones((1, 2, 2)))),
+    )  # fmt: skip
+    assert C.converged_mask(ds).tolist() == [[False, False]]
+    assert C.converged_mask(ds, subsystem=0).tolist() == [[True, False]]
+    assert C.converged_mask(ds, subsystem=1).tolist() == [[False, True]]
+    # a settled subsystem (final error <= tol) counts even when its tail rate is not positive (round-off floor)
+    ds["final_error"][0, 0, 1] = 1e-13
+    ds["rate"][0, 0, 1] = -0.5
+    ds.attrs["summary_config"] = json.dumps({"tol": 1e-3})
+    assert C.converged_mask(ds, subsystem=1).tolist() == [[True, True]]
+    assert C.converged_mask(ds, "strict", subsystem=1).tolist() == [[False, False]]
+
+
+def test_json_row_cleaning():
+    row = C._clean(dict(a=math.nan, b=[1.0, math.inf, np.float64(2.0)], c={"d": np.int64(3)}, e=np.bool_(True)))
+    assert json.loads(json.dumps(row, allow_nan=False)) == dict(a=None, b=[1.0, None, 2.0], c={"d": 3}, e=True)
