@@ -972,7 +972,8 @@ def test_shipped_sweep_parses_and_says_what_it_answers(path):
     assert lines[0].startswith("# ") and len(lines[0]) > 20, "the file must open with a comment saying its question"
     assert spec.description
     assert spec.n_runs <= 1000 and spec.chunk_size <= 256  # sensible sizes for a 2-core machine
-    steps = math.ceil(spec.t_final / spec.dt - 1e-9)
+    dt = spec.dt_max if spec.dt == "auto" else spec.dt  # with "auto", dt_max bounds the step count from below
+    steps = math.ceil(spec.t_final / dt - 1e-9)
     assert spec.n_runs * steps <= 2e7, "too many rollout-steps for a shipped sweep"
 
 
