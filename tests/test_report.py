@@ -416,3 +416,22 @@ def test_tables_of_the_real_report_agree_with_the_data(real_report):
     assert len(pareto.rows) == len(front) > 0
     cells = list(itertools.chain.from_iterable(pareto.rows))
     assert M.fmt(values["rate"][front[0]]) in cells
+
+
+def test_violated_conditions_names_each_broken_sufficient_condition():
+    import dataclasses
+
+    import jaxmm
+    from jaxmm.report.render import violated_conditions
+
+    g = jaxmm.NHNH.paper_gains()  # k3 = 1, K1 = K2 = 100, Lambda = 2 I: all of Theorem 2 holds for Kmax = 3.26
+    assert violated_conditions("nhnh", "dynamic", g, 3.2649191) == []
+    bad = dataclasses.replace(g, k3=0.4, K1=0.5, K2=5.0, Lambda=np.diag([0.4, 3.0]))
+    got = violated_conditions("nhnh", "dynamic", bad, 3.2649191)  # Kmax^2/2 = 5.33 > K2 = 5
+    assert got[:3] == ["k3 <= 1/2", "K1 <= 1/2", "Lambda <= I/2"] and got[3].startswith("K2 <= Kmax^2/2")
+    assert violated_conditions("nhnh", "kinematic", bad, 3.26) == ["k3 <= 1/2", "Lambda <= I/2"]  # no K loop
+    h = dataclasses.replace(jaxmm.NHH.paper_gains(), K1=0.3)
+    assert violated_conditions("nhh", "dynamic", h, np.nan) == ["K1 <= 1/2"]
+    assert violated_conditions("nhh", "dynamic", jaxmm.NHH.paper_gains(), np.nan, ck_omitted=True) == [
+        "C_K omitted (Property 1)"
+    ]

@@ -242,6 +242,12 @@ def build(ds) -> Report:
                                        "slower subsystem's, the settling time the later one's, the peak input the "
                                        "largest over the inputs.")))  # fmt: skip
 
+    blocks.append(Block("h2", "Lyapunov function along the rollouts"))
+    lyap = lyapunov_increases(ds)
+    blocks.append(Block("p", lyap["summary"]))
+    if lyap["rows"]:
+        blocks.append(Block("table", Table(lyap["header"], lyap["rows"], lyap["caption"])))
+
     blocks.append(Block("h2", "Sweep specification"))
     blocks.append(Block("pre", str(ds.attrs.get("spec_toml", "(not stored)"))))
 
@@ -253,6 +259,72 @@ def build(ds) -> Report:
                ("summary config", str(ds.attrs.get("summary_config", "?")))]  # fmt: skip
     title = f"Sweep report: {desc}" if desc else "Sweep report"
     return Report(title, blocks, figures, skipped, footer)
+
+
+MAX_LYAPUNOV_ROWS = 25
+
+
+def violated_conditions(system: str, mode: str, gains, k_max: float, *, ck_omitted: bool = False) -> list[str]:
+    """The paper's sufficient conditions a gain set violates (Theorem 1 for nhh, Theorem 2 for nhnh).
+
+    ``k_max`` is the run's own sup ||K_l|| along its motion (nhnh). Kinematic
+    mode has no K1/K2 loop, so only k3 and Lambda apply there. ``ck_omitted``:
+    the controller drops C_K under a non-Christoffel factorization, which
+    breaks the skew-symmetry both proofs use (paper Property 1).
+    """
+    out = ["C_K omitted (Property 1)"] if ck_omitted and mode == "dynamic" else []
+    if not float(gains.k3) > 0.5:
+        out.append("k3 <= 1/2")
+    if mode == "dynamic" and not float(gains.K1) > 0.5:
+        out.append("K1 <= 1/2")
+    if system == "nhnh":
+        if not float(np.linalg.eigvalsh(np.asarray(gains.Lambda, float)).min()) > 0.5:
+            out.append("Lambda <= I/2")
+        if mode == "dynamic" and np.isfinite(k_max) and not float(gains.K2) > 0.5 * k_max**2:
+            out.append(f"K2 <= Kmax^2/2 = {M.fmt(0.5 * k_max**2)}")
+    return out
+
+
+def lyapunov_increases(ds) -> dict:
+    """Where the paper's Lyapunov function (19)/(34)/(39) increased (which gains and starts), and
+    whether that happens only where a sufficient condition is violated."""
+    from ..scenario import apply_overrides
+    from ..sweep.spec import parse_spec
+
+    frac = np.asarray(ds["lyapunov_increase_fraction"].values, float).ravel()
+    peak = np.asarray(ds["lyapunov_peak_increase"].values, float).ravel()
+    kmax = np.asarray(ds["max_kl_norm"].values, float).ravel()
+    hit = np.flatnonzero(frac > 0)
+    n = frac.size
+    if not len(hit):
+        return dict(summary=f"The Lyapunov function never increased (beyond its tolerance) in any of the {n} "
+                    "rollouts.", rows=[], header=[], caption="")  # fmt: skip
+    try:
+        spec = parse_spec(str(ds.attrs["spec_toml"]))
+        base = spec.baseline()
+    except Exception:  # noqa: BLE001 - the report still shows the counts
+        spec = None
+    header = [*spec.dims, "steps with V increasing", "largest increase", "conditions violated"] if spec else []
+    rows, n_violating = [], 0
+    for i in hit:
+        if spec is None:
+            continue
+        ov = spec.overrides(int(i))
+        gains = apply_overrides(base, spec.system, ov).gains
+        ck_omitted = spec.coriolis != "christoffel" and not spec.correction
+        bad = violated_conditions(spec.system, spec.mode, gains, kmax[i], ck_omitted=ck_omitted)
+        n_violating += bool(bad)
+        if len(rows) < MAX_LYAPUNOV_ROWS:
+            pos = np.unravel_index(int(i), spec.shape)
+            coords = [M.fmt(ov.get(d, pos[j])) if d != "sample" else str(pos[j]) for j, d in enumerate(spec.dims)]
+            rows.append(coords + [f"{100 * frac[i]:.2g} %", M.fmt(peak[i]), ", ".join(bad) or "none"])
+    only = "yes" if spec is not None and n_violating == len(hit) else ("no" if spec is not None else "unknown")
+    summary = (f"The Lyapunov function increased in {len(hit)} of {n} rollouts; {n_violating} of those violate a "
+               f"sufficient condition of the paper. Increases only where a condition is violated: {only}.")  # fmt: skip
+    caption = (f"Rollouts whose Lyapunov function increased (first {MAX_LYAPUNOV_ROWS} shown), with the share of "
+               "steps where it did, the largest one-step increase, and the conditions their gains violate (K2 "
+               "against the run's own sup ||K_l|| along its motion).")  # fmt: skip
+    return dict(summary=summary, rows=rows, header=header, caption=caption)
 
 
 # --- writing ------------------------------------------------------------------------------------
