@@ -220,8 +220,6 @@ class Simulator:
         exact = _same_values(args["plant"], args["nominal"])
         xs, taus, diag, metrics = self._jitted(**args, in_axes=in_axes, exact_model=exact)
         t = np.arange(self.n_save + 1) * self.save_every * self.dt
-        if size is not None and all(a is None for a in in_axes):  # pragma: no cover
-            size = None
         return Result(
             system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
             diagnostics=jax.tree_util.tree_map(np.asarray, diag),
