@@ -30,12 +30,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import importlib.metadata
 import io
 import json
 import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -48,6 +46,7 @@ from . import __version__
 from .diagnostics import FLAG_NAMES, describe
 from .errors import InputError
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
+from .provenance import provenance
 from .report import write_atomic, write_text_atomic
 from .scenario import SCENARIOS, apply_overrides, scenario
 from .simulate import Simulator
@@ -100,18 +99,6 @@ def _jsonable(value):
 def _pytree_dict(obj) -> dict:
     """The traced (non-static) fields of a frozen pytree dataclass, as JSON values."""
     return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj) if not f.metadata.get("static")}
-
-
-def _versions() -> dict:
-    out = {"jaxmm": __version__, "jax": jax.__version__, "numpy": np.__version__}
-    for dist in ("jaxlib", "matplotlib"):
-        try:
-            out[dist] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:  # pragma: no cover
-            out[dist] = None
-    out["python"] = platform.python_version()
-    out["jax_backend"] = jax.default_backend()
-    return out
 
 
 def _positive(flag: str, value: float):
@@ -308,7 +295,7 @@ def cmd_simulate(args, argv) -> int:
         "summary": summ,
         "files": {"trajectory": TRAJECTORY_FILE, "figures": [p.name for p in fig_paths]},
         "timings_s": progress.timings,
-        "versions": _versions(),
+        "versions": provenance(),
     }
     buf = io.StringIO()
     json.dump(info, buf, indent=2, allow_nan=False)

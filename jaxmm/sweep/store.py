@@ -15,15 +15,13 @@ A chunk whose write was interrupted has no marker and is recomputed on
 from __future__ import annotations
 
 import json
-import os
-import platform
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
+from ..provenance import provenance
+from ..report import write_text_atomic as atomic_write
 from ..summaries import OUTCOMES, SUBSYSTEMS
 from ..systems import get_system
 from .spec import SAMPLE_DIM, SweepSpec, parse_spec
@@ -39,52 +37,6 @@ METRIC_DIMS = {
     "initial_error": ("subsystem",), "final_error": ("subsystem",), "peak_error": ("subsystem",),
     "settling_time": ("subsystem",), "rate": ("subsystem",), "peak_tau": ("tau",),
 }  # fmt: skip
-
-
-def atomic_write(path: Path, data: bytes | str):
-    """Write ``data`` to ``path`` via a temporary file and rename: never half-written."""
-    path = Path(path)
-    mode = "wb" if isinstance(data, bytes) else "w"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode) as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def git_revision() -> str:
-    """The git revision of the jaxmm source tree, or "unknown"."""
-    here = Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        rev = out.stdout.strip()
-        if out.returncode == 0 and rev:
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                                   capture_output=True, text=True, timeout=5).stdout.strip()  # fmt: skip
-            return rev + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return "unknown"
-
-
-def provenance() -> dict:
-    """Package versions, Python, platform and git revision (stored with every result)."""
-    import jax
-    import xarray
-    import zarr
-
-    from .. import __version__
-
-    return dict(
-        jaxmm=__version__, jax=jax.__version__, numpy=np.__version__, xarray=xarray.__version__,
-        zarr=zarr.__version__, python=platform.python_version(), platform=platform.platform(),
-        git_revision=git_revision(), jax_backend=jax.default_backend(),
-    )  # fmt: skip
 
 
 class SweepStore:

@@ -171,9 +171,11 @@ class System:
         zr, cdot, info, rate = self.linearized_reference(q, c, gains, nominal, task)
         lyapunov, stiffness = info.pop("V_kin"), info.pop("kin_rate")
         if mode == "kinematic":
-            zr_dot = rate(mech.G(q, nominal) @ zr, cdot)
+            G_c = mech.G(q, nominal)
+            G_p = G_c if plant is nominal else mech.G(q, plant)  # exact model: one G
+            zr_dot = rate(G_c @ zr, cdot)
             tau = jnp.zeros(mech.n_tau, x.dtype)
-            xdot = jnp.concatenate([mech.G(q, plant) @ zr, zr_dot, cdot])
+            xdot = jnp.concatenate([G_p @ zr, zr_dot, cdot])
         elif mode == "dynamic":
             zr_dot = rate(mech.G(q, nominal) @ zeta, cdot)
             red_c = self.reduced(q, zeta, nominal, coriolis)

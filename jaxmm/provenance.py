@@ -1,0 +1,44 @@
+"""What a result depends on besides its inputs: package versions, platform, git revision.
+
+Stored with every CLI run (``run.json``) and every sweep store, so a result
+can be traced to the code and libraries that produced it.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import platform
+import subprocess
+from pathlib import Path
+
+
+def git_revision() -> str:
+    """The git revision of the jaxmm source tree ("+dirty" with uncommitted changes), or "unknown"."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        rev = out.stdout.strip()
+        if out.returncode == 0 and rev:
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                                   capture_output=True, text=True, timeout=5).stdout.strip()  # fmt: skip
+            return rev + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return "unknown"
+
+
+def provenance() -> dict:
+    """Versions of jaxmm and its libraries, Python, platform, JAX backend and git revision."""
+    import jax
+
+    from . import __version__
+
+    out = dict(jaxmm=__version__, jax=jax.__version__)
+    for dist in ("jaxlib", "numpy", "scipy", "matplotlib", "xarray", "zarr"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:  # pragma: no cover - optional at run time
+            out[dist] = None
+    out.update(python=platform.python_version(), platform=platform.platform(), jax_backend=jax.default_backend(),
+               git_revision=git_revision())  # fmt: skip
+    return out
