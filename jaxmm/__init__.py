@@ -7,14 +7,21 @@ type (nh,nh) (system ``"nhnh"``).
 
 The package never changes ``jax.config``: float64 (the default for
 correctness) needs ``jax.config.update("jax_enable_x64", True)`` first.
+Importing it does ask XLA for one CPU host device per core (before JAX's
+backend starts; ``JAXMM_HOST_DEVICES=1`` opts out), so batches use every
+core: see :mod:`jaxmm.host_devices`.
 """
 
-from . import diagnostics, paths
-from .errors import InputError
-from .integrate import rk4_step, rollout
-from .scenario import Scenario, apply_overrides, scenario
-from .simulate import Result, Simulator, grid, stack, step_plan
-from .systems import NHH, NHNH, SYSTEMS, get_system
+from . import host_devices as _host_devices
+
+_host_devices.configure()
+
+from . import diagnostics, paths  # noqa: E402
+from .errors import InputError  # noqa: E402
+from .integrate import rk4_step, rollout  # noqa: E402
+from .scenario import Scenario, apply_overrides, scenario  # noqa: E402
+from .simulate import Result, Simulator, grid, stack, step_plan  # noqa: E402
+from .systems import NHH, NHNH, SYSTEMS, get_system  # noqa: E402
 
 __version__ = "0.1.0"
 

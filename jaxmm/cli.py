@@ -3,7 +3,9 @@
     jaxmm simulate --system {nhh,nhnh} --scenario paper [--mode dynamic|kinematic]
                    [--t-final T] [--dt DT] [--save-dt S] [--coriolis christoffel|alternative]
                    [--set KEY=VALUE ...] --out DIR
-    jaxmm sweep FILE.toml --out DIR [--resume] [--no-report]
+    jaxmm sweep FILE.toml --out DIR [--resume] [--no-report] [--device auto|cpu|gpu]
+                [--scheduler local:N|ADDRESS | --shard I/N]      (see jaxmm.sweep.dist, jaxmm.sweep.shard)
+    jaxmm sweep --merge DIR [--no-report]
     jaxmm report DIR
     jaxmm tune --system S --gains gains.k3,... --out DIR      (see jaxmm.tune)
     jaxmm conditions --system S [--conditions k3,K1,...] --out DIR   (see jaxmm.conditions)
@@ -19,7 +21,9 @@ one-line diagnostics summary go to stdout.
 
 Bad input (:class:`jaxmm.InputError`) is reported as one line
 ``jaxmm: error: ...`` with exit status 2, before any computation and before
-anything is written; argparse's usage errors also exit with 2.
+anything is written; argparse's usage errors also exit with 2. ``jaxmm sweep
+--merge DIR`` exits with 1 when chunks are missing (an unfinished sweep, not
+bad input; the message names them and their shards).
 
 The CLI turns on JAX's float64 mode (``jax_enable_x64``) before computing
 anything; the library itself never changes ``jax.config``.
@@ -51,6 +55,7 @@ from .report import write_atomic, write_text_atomic
 from .scenario import SCENARIOS, apply_overrides, scenario
 from .simulate import Simulator
 from .summaries import OUTCOMES, SUBSYSTEMS
+from .sweep.device import DEVICES
 from .systems import MODES, SYSTEMS, get_system
 
 PROG = "jaxmm"
@@ -225,7 +230,7 @@ def cmd_simulate(args, argv) -> int:
     system = get_system(args.system)
     sc = apply_overrides(scenario(system, args.scenario), system, args.set)
     sim = Simulator(system, t_final=args.t_final, dt=args.dt, mode=args.mode, save_dt=args.save_dt,
-                    coriolis=args.coriolis)  # fmt: skip
+                    coriolis=args.coriolis, fast=args.fast)  # fmt: skip
     out = Path(args.out)
     _check_out_dir(out)
 
@@ -278,6 +283,7 @@ def cmd_simulate(args, argv) -> int:
         "scenario": args.scenario,
         "overrides": list(args.set),
         "coriolis": args.coriolis,
+        "fast": args.fast,
         "t_final": sim.t_final,
         "dt_requested": args.dt,
         "dt_used": res.dt,
@@ -358,35 +364,106 @@ def _add_simulate(sub):
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value; repeatable"
     )
+    p.add_argument("--fast", action="store_true",
+                   help="use the generated closed-form right-hand side (same results to 1e-10; slower to compile)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (created if needed)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages on stderr")
     p.set_defaults(func=cmd_simulate)  # fmt: skip
     return p
 
 
+def _check_sweep_args(args):
+    """The sweep's flags fit together (InputError naming them otherwise); returns the parsed --shard."""
+    from .sweep.dist import parse_scheduler
+    from .sweep.shard import parse_shard
+
+    if args.merge is not None:
+        given = [f for f, v in (("FILE.toml", args.file), ("--out", args.out), ("--resume", args.resume),
+                                ("--scheduler", args.scheduler), ("--shard", args.shard)) if v]  # fmt: skip
+        if given:
+            raise InputError(f"--merge DIR takes no {', '.join(given)}: it only checks and completes the store in DIR")
+        return None
+    if args.file is None:
+        raise InputError("sweep needs FILE.toml and --out DIR (or --merge DIR)")
+    if args.out is None:
+        raise InputError(f"sweep {args.file}: --out DIR is required")
+    if args.scheduler is not None and args.shard is not None:
+        raise InputError("--scheduler and --shard are alternatives: --shard I/N is for job arrays without Dask")
+    if args.scheduler is not None:
+        parse_scheduler(args.scheduler)
+    return parse_shard(args.shard) if args.shard is not None else None
+
+
 def cmd_sweep(args, argv) -> int:
     from .sweep import load_spec
     from .sweep.run import run_sweep
 
+    shard = _check_sweep_args(args)
+    if args.merge is not None:
+        return _merge(args)
     spec = load_spec(args.file)  # validates everything before any compute
     if args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out}: exists and is not a directory")
+    if args.scheduler is None:  # Dask workers choose their device themselves (they may have a GPU the client lacks)
+        from .sweep.device import select_device
+
+        select_device(args.device)
     log = _Progress(args.quiet)
     step = f"dt = auto (<= {spec.dt_max:g})" if spec.dt == "auto" else f"dt <= {spec.dt:g}"
+    where = f" on {args.scheduler}" if args.scheduler else (f", shard {shard[0]}/{shard[1]}" if shard else "")
     log.say(f"sweep {args.file}: {spec.n_runs} rollouts of {spec.system} ({spec.mode}) in {spec.n_chunks} chunks "
-            f"of {spec.chunk_size}, {spec.t_final:g} s at {step}")  # fmt: skip
+            f"of {spec.chunk_size}, {spec.t_final:g} s at {step}{where}")  # fmt: skip
     try:
-        store = run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet)
+        if args.scheduler is not None:
+            from .sweep.dist import ClusterError, run_sweep_dask
+
+            try:
+                store = run_sweep_dask(spec, args.out, args.scheduler, resume=args.resume, progress=not args.quiet,
+                                       device=args.device)  # fmt: skip
+            except ClusterError as exc:
+                _error(exc)
+                return 1
+        else:
+            store = run_sweep(spec, args.out, resume=args.resume, progress=not args.quiet, shard=shard)
     except KeyboardInterrupt:
         from .sweep.store import SweepStore
 
         done = len(SweepStore(args.out, spec).done()) if (args.out / "spec.toml").exists() else 0
+        again = f"--shard {args.shard}" if shard else "--resume"
         _error(f"interrupted: {done} of {spec.n_chunks} chunks written; continue with "
-               f"`jaxmm sweep {args.file} --out {args.out} --resume`")  # fmt: skip
+               f"`jaxmm sweep {args.file} --out {args.out} {again}`")  # fmt: skip
         return 130
+    if shard is not None:
+        left = store.missing()
+        print(f"results: {store.zarr_path} (shard {shard[0]}/{shard[1]}: {getattr(store, 'elapsed', 0.0):.1f} s; "
+              f"{spec.n_chunks - len(left)} of {spec.n_chunks} chunks in the store)")  # fmt: skip
+        print(f"when every shard has finished: jaxmm sweep --merge {args.out}")
+        return 0
     print(f"results: {store.zarr_path} ({spec.n_runs} rollouts, {getattr(store, 'elapsed', 0.0):.1f} s)")
+    execution = getattr(store, "execution", None)
+    if execution:
+        print(f"dask: {execution['n_chunks']} chunks on {len(execution['workers'])} workers, "
+              f"{execution['written_by_workers']} written by the workers, {execution['gathered_by_client']} "
+              "gathered by the client")  # fmt: skip
     if not args.no_report:
         return _render(args.out)
+    return 0
+
+
+def _merge(args) -> int:
+    """--merge DIR: exit 0 when every chunk is there (COMPLETE written, report rendered), 1 naming the
+    missing chunks and their shards otherwise, 2 when DIR holds no sweep."""
+    from .sweep.run import merge_sweep
+    from .sweep.store import IncompleteError
+
+    try:
+        store = merge_sweep(args.merge)
+    except IncompleteError as exc:
+        _error(exc)
+        return 1
+    print(f"complete: {store.zarr_path} ({store.spec.n_runs} rollouts in {store.spec.n_chunks} chunks)")
+    if not args.no_report:
+        return _render(args.merge)
     return 0
 
 
@@ -410,10 +487,30 @@ def _add_sweep(sub):
         description="Run a declarative gain / initial-condition sweep (see sweeps/*.toml) in chunks through the "
         "batched simulator; results go to DIR/results.zarr (an xarray Dataset), the report to DIR/report/.",
     )
-    p.add_argument("file", type=Path, metavar="FILE.toml", help="sweep specification")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR")
+    p.add_argument("file", type=Path, nargs="?", metavar="FILE.toml", help="sweep specification")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output directory (required with FILE.toml)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR (on any scheduler)")
     p.add_argument("--no-report", action="store_true", help="do not render the report at the end")
+    p.add_argument(
+        "--device",
+        default="auto",
+        choices=DEVICES,
+        help="where the rollouts run: auto (a GPU if JAX sees one, else the CPU; default), cpu, gpu",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the chunks on a Dask cluster: local:N (a LocalCluster of N worker processes here), "
+        "a scheduler address (tcp://host:8786) or a scheduler file (needs pip install 'jaxmm[dist]')",
+    )
+    p.add_argument(
+        "--shard",
+        metavar="I/N",
+        help="job-array mode: run only shard I of N (1 <= I <= N) into the shared store DIR; finish with --merge DIR",
+    )
+    p.add_argument("--merge", type=Path, metavar="DIR",
+                   help="check that every chunk of the sweep in DIR is there (exit 1 naming the missing shards "
+                   "and chunks), mark it complete and render its report")  # fmt: skip
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or messages on stderr")
     p.set_defaults(func=cmd_sweep)
     r = sub.add_parser(
@@ -445,9 +542,25 @@ def _error(msg: str):
     print(f"{PROG}: error: {' '.join(str(msg).splitlines())}", file=sys.stderr, flush=True)
 
 
+def _persistent_compilation_cache():
+    """Keep XLA's compiled programs on disk (JAX's persistent compilation cache), so a rollout compiled
+    once on this machine loads in about a second next time: the CLI's compiles (10-30 s) are paid once
+    per system, mode and batch shape. ``JAXMM_XLA_CACHE`` names the directory; ``0`` turns it off."""
+    import os
+
+    where = os.environ.get("JAXMM_XLA_CACHE", "")
+    if where == "0" or jax.config.jax_compilation_cache_dir:
+        return
+    from .codegen import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", where or str(cache_dir().parent / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv=None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     jax.config.update("jax_enable_x64", True)  # before any computation; the library never does this
+    _persistent_compilation_cache()
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     try:

@@ -7,6 +7,8 @@ be differentiated with ``jax.grad``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -25,7 +27,7 @@ def rk4_step(f, x, dt):
 
 def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, mode="dynamic",
             coriolis="christoffel", correction=True, singular_tol=1e-6, frenet_tol=0.0,
-            summary: SummaryConfig | None = None):  # fmt: skip
+            summary: SummaryConfig | None = None, fast: bool = False):  # fmt: skip
     """Integrate one closed loop for ``n_save * save_every`` RK4 steps of size ``dt``.
 
     Returns ``(xs, taus, diag)``: states (n_save + 1, n_x) and torques
@@ -34,13 +36,22 @@ def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, 
     With ``summary`` (a :class:`~jaxmm.summaries.SummaryConfig`), a fourth
     item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the decimated trajectory is kept:
     memory does not grow with ``save_every``. In kinematic mode the velocity
-    slots are first set to zeta_r(x0).
+    slots are first set to zeta_r(x0). ``fast`` evaluates the right-hand side
+    through its generated closed form (:mod:`jaxmm.systems.closed_form`); an
+    exact model is passed as ``plant is nominal``.
     """
     cfg = summary or SummaryConfig()
     n_steps = n_save * save_every
+    opts = dict(mode=mode, coriolis=coriolis, correction=correction)
+    if fast:
+        from .systems.closed_form import closed_loop_rhs
+
+        rhs = closed_loop_rhs(system, **opts, exact_model=plant is nominal, example=(x0, gains, plant, nominal, task))
+    else:
+        rhs = functools.partial(system.rhs, **opts)
 
     def f(x):
-        return system.rhs(x, gains, plant, nominal, task, mode=mode, coriolis=coriolis, correction=correction)
+        return rhs(x, gains, plant, nominal, task)
 
     def upd(acc, k, x, info):
         return _summ.update(acc, k, x, info, dt=dt, t_tail=cfg.tail_start * n_steps * dt, cfg=cfg,

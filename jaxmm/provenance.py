@@ -27,8 +27,24 @@ def git_revision() -> str:
     return "unknown"
 
 
-def provenance() -> dict:
-    """Versions of jaxmm and its libraries, Python, platform, JAX backend and git revision."""
+def device_description(device=None) -> str:
+    """``"platform:id kind"`` of ``device``, default JAX's default device here (``"cpu:0 cpu"``,
+    ``"gpu:0 NVIDIA H100 80GB HBM3"``): the ``jax_default_device`` setting if any, else the first device."""
+    import jax
+
+    if device is None:
+        device = jax.config.jax_default_device or jax.devices()[0]
+    if isinstance(device, str):  # the setting may name a platform
+        device = jax.devices(device)[0]
+    return f"{device.platform}:{device.id} {device.device_kind}"
+
+
+def provenance(device: str | None = None) -> dict:
+    """Versions of jaxmm and its libraries, Python, platform, JAX backend, device and git revision.
+
+    ``device`` describes where the computation ran when that is not this
+    process (a sweep on Dask workers); default :func:`device_description`.
+    """
     import jax
 
     from . import __version__
@@ -40,5 +56,5 @@ def provenance() -> dict:
         except importlib.metadata.PackageNotFoundError:  # pragma: no cover - optional at run time
             out[dist] = None
     out.update(python=platform.python_version(), platform=platform.platform(), jax_backend=jax.default_backend(),
-               git_revision=git_revision())  # fmt: skip
+               device=device or device_description(), git_revision=git_revision())  # fmt: skip
     return out

@@ -25,6 +25,7 @@ import numpy as np
 
 from .diagnostics import Diagnostics
 from .errors import InputError
+from .host_devices import batch_sharding
 from .integrate import rollout
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
 from .summaries import RK4_STABILITY_BOUND, SummaryConfig
@@ -129,10 +130,17 @@ class Simulator:
       summary: settings of the in-scan summaries (a SummaryConfig; default SummaryConfig()).
       dtype: "float64" (default; needs ``jax.config.update("jax_enable_x64", True)``)
         or "float32".
+      fast: evaluate the closed loop through its generated closed form
+        (:mod:`jaxmm.systems.closed_form`; same function, about 5x faster per
+        step, agreement with the autodiff path tested to 1e-10; the first
+        trace derives it, seconds, then it is cached on disk).
+      shard: split batches over the CPU host devices (:mod:`jaxmm.host_devices`)
+        when the batch divides evenly; results are the same either way.
     """
 
     def __init__(self, system, *, t_final, dt, mode="dynamic", save_dt=None, coriolis="christoffel",
-                 correction=True, singular_tol=1e-6, frenet_tol=0.0, summary=None, dtype="float64"):  # fmt: skip
+                 correction=True, singular_tol=1e-6, frenet_tol=0.0, summary=None, dtype="float64",
+                 fast=False, shard=True):  # fmt: skip
         self.system = get_system(system)
         if mode not in MODES:
             raise InputError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -148,13 +156,14 @@ class Simulator:
                 "before using jaxmm (or pass dtype='float32')"
             )
         self.mode, self.coriolis, self.correction = mode, coriolis, bool(correction)
+        self.fast, self.shard = bool(fast), bool(shard)
         self.dtype = jnp.dtype(dtype)
         self.t_final = float(t_final) if isinstance(t_final, (int, float)) else t_final
         self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt, save_dt)
         self.n_save = self.n_steps // self.save_every
         self._opts = dict(mode=mode, coriolis=coriolis, correction=self.correction,
                           singular_tol=float(singular_tol), frenet_tol=float(frenet_tol),
-                          summary=summary if summary is not None else SummaryConfig())  # fmt: skip
+                          summary=summary if summary is not None else SummaryConfig(), fast=bool(fast))  # fmt: skip
         self.n_traces = 0  # incremented each time the rollout is traced (compiled)
         self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model"))
         self._signals_jitted = jax.jit(self._signals_batched, static_argnames="axes")
@@ -218,13 +227,21 @@ class Simulator:
         """Run the rollout(s); omitted arguments take the paper scenario's values."""
         args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
         exact = _same_values(args["plant"], args["nominal"])
-        xs, taus, diag, metrics = self._jitted(**args, in_axes=in_axes, exact_model=exact)
+        xs, taus, diag, metrics = self._jitted(**self._shard(args, in_axes, size), in_axes=in_axes, exact_model=exact)
         t = np.arange(self.n_save + 1) * self.save_every * self.dt
         return Result(
             system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
             diagnostics=jax.tree_util.tree_map(np.asarray, diag),
             summary={k: np.asarray(v) for k, v in metrics.items()}, inputs=args, batch_size=size, dt=self.dt,
         )  # fmt: skip
+
+    def _shard(self, args, in_axes, size):
+        """Batched arguments split over the host devices (jaxmm.host_devices); others as they are."""
+        sharding = batch_sharding(size) if self.shard else None
+        if sharding is None:
+            return args
+        return {name: (jax.device_put(v, sharding) if ax == 0 else v)
+                for (name, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
 
     def stiffness(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> np.ndarray:
         """The closed loop's stiffness estimate (StepInfo.stiffness, 1/s) at the rollouts' initial states.

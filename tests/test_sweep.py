@@ -436,7 +436,8 @@ def test_interrupted_sweep_resumes_to_the_same_store(nhnh_sweep, tmp_path, monke
     rc, _, err = sweep_cli(spec_path, out)
     assert rc == 130
     assert f"interrupted: 2 of {n} chunks written" in err and "--resume" in err
-    assert count_chunks == [0, 1, 2]
+    # one chunk in flight per host device (jaxmm.host_devices): with two, chunk 3 may be computing too
+    assert {0, 1, 2} <= set(count_chunks) <= set(range(2 + len(jax.devices())))
     assert marker_indices(out) == {0, 1} and not (out / "COMPLETE").exists()
     with pytest.raises(InputError, match="incomplete"):
         open_results(out)

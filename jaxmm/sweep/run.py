@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from ..simulate import Simulator
+from .shard import shard_chunks
 from .spec import SweepSpec
 from .store import SweepStore
 
@@ -21,7 +22,8 @@ def make_simulator(spec: SweepSpec, dt: float | None = None) -> Simulator:
     dt = dt if dt is not None else (spec.dt_max if spec.dt == "auto" else spec.dt)
     return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=None,
                      coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
-                     frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype)  # fmt: skip
+                     frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype,
+                     fast=spec.fast, shard=False)  # fmt: skip
 
 
 def run_chunk(spec: SweepSpec, sim: Simulator, i: int, auto_sims: dict | None = None) -> dict:
@@ -79,33 +81,103 @@ def _run_auto(spec: SweepSpec, sim: Simulator, idx, sims: dict) -> dict:
     return out
 
 
-def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool = True) -> SweepStore:
+def n_runs_in(spec: SweepSpec, chunks) -> int:
+    """The number of rollouts in ``chunks`` (the last chunk may be short)."""
+    return sum(spec.chunk_slice(i).stop - spec.chunk_slice(i).start for i in chunks)
+
+
+def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo):
+    """Yield (i, metrics) for the chunks ``todo``, as they finish.
+
+    With several CPU host devices (:mod:`jaxmm.host_devices`) each device runs
+    whole chunks, one thread per device. A chunk is never split over devices:
+    its numbers then depend only on the sweep file (one compiled batch shape
+    on one device), bit for bit the same as a single-device run or a Dask
+    worker (a batch split over devices differs in the last bits).
+    The store is written by the caller, in this thread.
+    """
+    import jax
+
+    devices = jax.devices()
+    if len(devices) < 2 or devices[0].platform != "cpu" or len(todo) < 2:
+        auto_sims: dict = {}
+        for i in todo:
+            yield i, run_chunk(spec, sim, i, auto_sims)
+        return
+    import queue
+    import threading
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    slots: queue.SimpleQueue = queue.SimpleQueue()
+    for k in range(len(devices)):
+        slots.put(k)
+    local = threading.local()
+    auto = [{} for _ in devices]  # dt = "auto" simulators, one cache per device thread
+
+    def claim():
+        local.k = slots.get()
+
+    def work(i):
+        with jax.default_device(devices[local.k]):
+            return i, run_chunk(spec, sim, i, auto[local.k])
+
+    pool = ThreadPoolExecutor(max_workers=len(devices), initializer=claim, thread_name_prefix="jaxmm-device")
+    try:
+        futures = [pool.submit(work, i) for i in todo]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # an interrupt loses only the chunks in flight
+
+
+def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool = True,
+              shard: tuple[int, int] | None = None) -> SweepStore:  # fmt: skip
     """Run every chunk not yet in the store, then mark the store complete.
 
     Chunks are written as they finish; an interruption loses at most the
     chunk in flight, and ``resume=True`` continues with the same results.
+
+    ``shard=(I, N)`` runs only shard I's chunks (:mod:`jaxmm.sweep.shard`) of a
+    job array: it joins the store another shard created (no ``resume``
+    needed), skips its chunks already there, and leaves marking the store
+    complete to :func:`merge_sweep`, run once every shard has finished.
     """
     from tqdm import tqdm
 
     sim = make_simulator(spec)
-    store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt)
+    store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, join=shard is not None)
+    mine = range(spec.n_chunks) if shard is None else shard_chunks(spec.n_chunks, *shard)
+    if shard is not None:
+        store.record_shards(shard[1])
     done = store.done()
-    todo = [i for i in range(spec.n_chunks) if i not in done]
-    n_done = sum(len(range(*spec.chunk_slice(i).indices(spec.n_runs))) for i in done)
-    bar = tqdm(total=spec.n_runs, initial=n_done, unit="rollout", disable=not progress, file=sys.stderr,
-               desc=f"{spec.system} {spec.mode}", dynamic_ncols=True)  # fmt: skip
+    todo = [i for i in mine if i not in done]
+    desc = f"{spec.system} {spec.mode}" + (f" shard {shard[0]}/{shard[1]}" if shard else "")
+    bar = tqdm(total=n_runs_in(spec, mine), initial=n_runs_in(spec, set(mine) & done), unit="rollout",
+               disable=not progress, file=sys.stderr, desc=desc, dynamic_ncols=True)  # fmt: skip
     t0 = time.perf_counter()
-    auto_sims: dict = {}
     try:
-        for n, i in enumerate(todo):
-            if n == 0:
-                bar.set_postfix_str("compiling")
-            metrics = run_chunk(spec, sim, i, auto_sims)
+        if todo:
+            bar.set_postfix_str("compiling")
+        for i, metrics in _chunks_over_devices(spec, sim, todo):
             store.write_chunk(i, metrics)
             bar.update(len(metrics["outcome"]))
             bar.set_postfix_str(f"chunk {i + 1}/{spec.n_chunks}")
     finally:
         bar.close()
-    store.mark_complete()
+    if shard is None:
+        store.mark_complete()
     store.elapsed = time.perf_counter() - t0
+    return store
+
+
+def merge_sweep(out_dir) -> SweepStore:
+    """Check that every chunk of the sweep in ``out_dir`` is there, then mark it complete.
+
+    The step after a job array's shards. Raises
+    :class:`~jaxmm.sweep.store.IncompleteError` naming the missing chunks and
+    the shards they belong to; merging a complete store changes nothing.
+    """
+    store = SweepStore.open(out_dir)
+    if not store.is_complete():
+        store.mark_complete()
     return store

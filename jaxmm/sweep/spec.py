@@ -18,6 +18,7 @@ Format (every key optional unless marked)::
     dtype = "float64"          # or "float32"
     frenet_tol = 0.0           # 1 - c l at or below this counts as leaving Frenet validity
     singular_tol = 1e-6        # rcond of K_l or J below this counts as singular
+    fast = false               # the generated closed-form right-hand side (jaxmm.systems.closed_form)
 
     [summary]                  # jaxmm.summaries.SummaryConfig fields
     tol = 1e-3
@@ -62,7 +63,7 @@ from ..systems import MODES, SYSTEMS, get_system
 
 TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
 SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
-              "frenet_tol", "singular_tol", "dt_max", "dt_safety"}  # fmt: skip
+              "frenet_tol", "singular_tol", "dt_max", "dt_safety", "fast"}  # fmt: skip
 AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
 MC_KEYS = {"samples", "seed", "box"}
 SAMPLE_DIM = "sample"
@@ -110,6 +111,7 @@ class SweepSpec:
     dtype: str = "float64"
     frenet_tol: float = 0.0
     singular_tol: float = 1e-6
+    fast: bool = False
     summary: SummaryConfig = SummaryConfig()
     fixed: dict = dataclasses.field(default_factory=dict)
     axes: tuple = ()
@@ -306,10 +308,11 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         kw["chunk_size"] = _number(where, "[sweep] chunk_size", sw["chunk_size"], positive=True, integer=True)
     if "coriolis" in sw:
         kw["coriolis"] = _choice(where, "[sweep] coriolis", sw["coriolis"], CORIOLIS_FACTORIZATIONS)
-    if "correction" in sw:
-        if not isinstance(sw["correction"], bool):
-            _err(where, f"[sweep] correction must be true or false, got {sw['correction']!r}")
-        kw["correction"] = sw["correction"]
+    for key in ("correction", "fast"):
+        if key in sw:
+            if not isinstance(sw[key], bool):
+                _err(where, f"[sweep] {key} must be true or false, got {sw[key]!r}")
+            kw[key] = sw[key]
     if "frenet_tol" in sw:
         kw["frenet_tol"] = float(_number(where, "[sweep] frenet_tol", sw["frenet_tol"]))
     if "singular_tol" in sw:

@@ -5,16 +5,29 @@ Layout of an output directory::
     DIR/spec.toml        the sweep file as run (identity of the sweep)
     DIR/results.zarr     flat arrays over a "run" dimension, zarr-chunked like the sweep
     DIR/chunks/NNNNNN    marker of a finished chunk, written only after its data
+    DIR/SHARDS           N, when the sweep runs as job-array shards (``--shard I/N``)
     DIR/COMPLETE         written only once every chunk marker exists
 
 A chunk whose write was interrupted has no marker and is recomputed on
 ``--resume``; a store without ``COMPLETE`` is never read as complete.
 :func:`open_results` reshapes the flat runs to the sweep's dimensions.
+
+Several processes may write one store at once (Dask workers, job-array
+shards): each chunk is one zarr chunk of every array (the zarr chunking is
+the sweep's ``chunk_size``), so the writers of different chunks touch
+different files, and only metadata written at creation is shared. Creation
+itself is all-or-nothing: the skeleton is built in a sibling directory and
+renamed onto DIR, so of several processes creating one store at once exactly
+one succeeds and the others find its finished skeleton.
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +37,14 @@ from ..provenance import provenance
 from ..report import write_text_atomic as atomic_write
 from ..summaries import OUTCOMES, SUBSYSTEMS
 from ..systems import get_system
+from .shard import describe_missing
 from .spec import SAMPLE_DIM, SweepSpec, parse_spec
 
 ZARR = "results.zarr"
 SPEC = "spec.toml"
 CHUNKS = "chunks"
 COMPLETE = "COMPLETE"
+SHARDS = "SHARDS"
 RUN_DIM = "run"
 
 # Trailing dimensions of the per-rollout metrics (jaxmm.summaries.finalize keys).
@@ -49,30 +64,77 @@ class SweepStore:
 
     # --- creation ------------------------------------------------------------------
     @classmethod
-    def create_or_resume(cls, out_dir, spec: SweepSpec, *, resume: bool, dt_used: float) -> SweepStore:
+    def create_or_resume(cls, out_dir, spec: SweepSpec, *, resume: bool, dt_used: float, join: bool = False,
+                         device: str | None = None) -> SweepStore:  # fmt: skip
+        """Create DIR's store for ``spec``, or reopen it.
+
+        An existing store of the same spec is reopened with ``resume`` (its
+        finished chunks are kept) or ``join`` (a job-array shard joining the
+        store another shard created); without either it is refused, as is a
+        store of another spec. ``device`` describes where the chunks are
+        computed, for the provenance (default: this process's device).
+        """
         out = Path(out_dir)
         if out.exists() and not out.is_dir():
             raise InputError(f"--out {out}: exists and is not a directory")
-        existing = out / SPEC
-        if existing.exists():
-            if not resume:
-                raise InputError(f"--out {out}: already holds a sweep; pass --resume to continue it, or choose another")
-            if existing.read_text() != spec.text:
-                raise InputError(f"--out {out}: holds a different sweep (its spec.toml differs from {spec.path})")
-            store = cls(out, spec)
-            if not store.zarr_path.exists():
-                store._init_zarr(dt_used)
-            return store
-        if out.exists() and any(out.iterdir()):
-            raise InputError(f"--out {out}: exists, is not empty and holds no sweep; choose an empty or new directory")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / CHUNKS).mkdir(exist_ok=True)
+        no_sweep = f"--out {out}: exists, is not empty and holds no sweep; choose an empty or new directory"
+        if not (out / SPEC).exists():
+            if out.exists() and any(out.iterdir()):
+                raise InputError(no_sweep)
+            if cls._create(out, spec, dt_used, device):
+                return cls(out, spec)
+            if not (out / SPEC).exists():  # lost the race, to something that is not a sweep
+                raise InputError(no_sweep)
+            join = True  # lost the race to another process creating this same store (shards starting together)
+        if not (resume or join):
+            raise InputError(f"--out {out}: already holds a sweep; pass --resume to continue it, or choose another")
+        if (out / SPEC).read_text() != spec.text:
+            raise InputError(f"--out {out}: holds a different sweep (its spec.toml differs from {spec.path})")
         store = cls(out, spec)
-        store._init_zarr(dt_used)
-        atomic_write(out / SPEC, spec.text)  # last: marks the directory as this sweep's
+        if not store.zarr_path.exists():
+            store._init_zarr(dt_used, device)
         return store
 
-    def _init_zarr(self, dt_used: float):
+    @classmethod
+    def _create(cls, out: Path, spec: SweepSpec, dt_used: float, device: str | None) -> bool:
+        """Build the skeleton (chunks/, the zarr arrays, spec.toml) beside ``out`` and rename it onto ``out``.
+
+        Returns False when another process got there first (``out`` no longer
+        empty). Where the rename cannot be done (``out`` a mount point, say),
+        the skeleton is built in place, spec.toml last: safe for one process.
+        """
+        out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.absolute().parent / f".{out.name}.creating-{uuid.uuid4().hex[:12]}"
+        try:
+            cls._build(tmp, spec, dt_used, device)
+            os.rename(tmp, out)  # atomic; replaces an empty directory, fails on a non-empty one
+            return True
+        except OSError as exc:
+            if exc.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                return False
+            if not (out.is_dir() and not any(out.iterdir())):
+                raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        cls._build(out, spec, dt_used, device)
+        return True
+
+    @classmethod
+    def _build(cls, d: Path, spec: SweepSpec, dt_used: float, device: str | None):
+        d.mkdir(parents=True, exist_ok=True)
+        (d / CHUNKS).mkdir(exist_ok=True)
+        cls(d, spec)._init_zarr(dt_used, device)
+        atomic_write(d / SPEC, spec.text)  # last: marks the directory as this sweep's
+
+    @classmethod
+    def open(cls, out_dir) -> SweepStore:
+        """The store in ``out_dir`` with the spec it holds; InputError when there is none."""
+        out = Path(out_dir)
+        if not (out / SPEC).is_file():
+            raise InputError(f"{out}: no sweep here (no {SPEC}); run `jaxmm sweep FILE.toml --out {out}` first")
+        return cls(out, parse_spec((out / SPEC).read_text(), str(out / SPEC)))
+
+    def _init_zarr(self, dt_used: float, device: str | None = None):
         import xarray as xr
 
         system = get_system(self.spec.system)
@@ -85,17 +147,17 @@ class SweepStore:
             fill = -1 if kind is np.int32 else np.nan
             data[name] = ((RUN_DIM, *trailing), np.full((n, *[sizes[d] for d in trailing]), fill, kind))
         ds = xr.Dataset(data)  # label coordinates (subsystem, tau names) are added by open_results
-        ds.attrs.update(self.attrs(dt_used))
+        ds.attrs.update(self.attrs(dt_used, device))
         enc = {k: {"chunks": (self.spec.chunk_size, *ds[k].shape[1:])} for k in ds.data_vars}
         ds.to_zarr(self.zarr_path, mode="w", encoding=enc, consolidated=False)
 
-    def attrs(self, dt_used: float) -> dict:
+    def attrs(self, dt_used: float, device: str | None = None) -> dict:
         s = self.spec
         return dict(
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
-            summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance()),
+            summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance(device)),
         )  # fmt: skip
 
     # --- chunks ---------------------------------------------------------------------
@@ -112,14 +174,56 @@ class SweepStore:
         xr.Dataset(data).to_zarr(self.zarr_path, region={RUN_DIM: sl}, consolidated=False)
         atomic_write(self.dir / CHUNKS / f"{i:06d}", f"{sl.start} {sl.stop}\n")
 
+    def missing(self) -> list[int]:
+        """The chunks without a marker, ascending."""
+        return sorted(set(range(self.spec.n_chunks)) - self.done())
+
     def mark_complete(self):
-        missing = sorted(set(range(self.spec.n_chunks)) - self.done())
+        missing = self.missing()
         if missing:
-            raise InputError(f"{self.dir}: cannot mark complete, chunks missing: {missing[:10]}")
+            raise IncompleteError(f"{self.dir}: cannot mark complete, {describe_missing(missing, self.n_shards())}")
         atomic_write(self.dir / COMPLETE, json.dumps(dict(n_runs=self.spec.n_runs, n_chunks=self.spec.n_chunks)))
+
+    def update_attrs(self, **attrs):
+        """Add attributes to the result store (e.g. how a distributed run went); call with no writer active."""
+        import zarr
+
+        zarr.open_group(self.zarr_path, mode="r+", use_consolidated=False).attrs.update(attrs)
+
+    # --- shards -----------------------------------------------------------------------
+    def record_shards(self, n_shards: int):
+        """Note that the sweep runs as ``n_shards`` job-array shards (refused if it runs as a different count)."""
+        have = self.n_shards()
+        if have is not None and have != n_shards:
+            raise InputError(f"--shard: {self.dir} is being run as {have} shards, not {n_shards}; "
+                             f"use --shard I/{have}")  # fmt: skip
+        if have is None:
+            atomic_write(self.dir / SHARDS, f"{n_shards}\n")
+
+    def n_shards(self) -> int | None:
+        p = self.dir / SHARDS
+        return int(p.read_text()) if p.is_file() else None
 
     def is_complete(self) -> bool:
         return (self.dir / COMPLETE).exists()
+
+
+class IncompleteError(InputError):
+    """A sweep with chunks missing, or not yet marked complete (``jaxmm sweep --merge`` exits 1 on it)."""
+
+
+def incomplete_message(store: SweepStore) -> str:
+    """Why ``store`` is not complete, and the command that finishes it."""
+    spec, out, missing, n_shards = store.spec, store.dir, store.missing(), store.n_shards()
+    file = spec.path or "FILE.toml"
+    head = f"{out}: sweep incomplete ({spec.n_chunks - len(missing)} of {spec.n_chunks} chunks written"
+    if not missing:
+        return f"{head}, not marked complete); finish it with `jaxmm sweep --merge {out}` " \
+               f"(or `jaxmm sweep {file} --out {out} --resume`)"  # fmt: skip
+    if n_shards:
+        return f"{head}; {describe_missing(missing, n_shards)}); run those shards with " \
+               f"`jaxmm sweep {file} --out {out} --shard I/{n_shards}`, then `jaxmm sweep --merge {out}`"  # fmt: skip
+    return f"{head}); finish it with `jaxmm sweep {file} --out {out} --resume`"
 
 
 def _metric_names():
@@ -141,15 +245,10 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
     import xarray as xr
 
     out = Path(out_dir)
-    if not (out / SPEC).is_file():
-        raise InputError(f"{out}: no sweep here (no {SPEC}); run `jaxmm sweep FILE.toml --out {out}` first")
-    spec = parse_spec((out / SPEC).read_text(), str(out / SPEC))
-    store = SweepStore(out, spec)
+    store = SweepStore.open(out)
+    spec = store.spec
     if not store.is_complete() and not allow_incomplete:
-        raise InputError(
-            f"{out}: sweep incomplete ({len(store.done())} of {spec.n_chunks} chunks written); "
-            f"finish it with `jaxmm sweep {spec.path or 'FILE.toml'} --out {out} --resume`"
-        )
+        raise IncompleteError(incomplete_message(store))
     try:
         flat = xr.open_zarr(store.zarr_path, consolidated=False).load()
     except Exception as exc:

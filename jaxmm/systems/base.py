@@ -180,14 +180,17 @@ class System:
             zr_dot = rate(mech.G(q, nominal) @ zeta, cdot)
             red_c = self.reduced(q, zeta, nominal, coriolis)
             K = self.K_diag(gains)
-            tau = computed_torque(red_c, zeta, zr, zr_dot, K, correction)
+            # C_K = 1/2 (dQ*/dt - C* - C*^T) vanishes identically for the Christoffel C (Property 1;
+            # tests/test_models.py checks it to rounding), so adding it only costs work: it is skipped.
+            use_ck = correction and coriolis != "christoffel"
+            tau = computed_torque(red_c, zeta, zr, zr_dot, K, use_ck)
             # An exact model (the same pytree passed as plant and nominal) is reduced once.
             red_p = red_c if plant is nominal else self.reduced(q, zeta, plant, coriolis)
             zeta_dot = jnp.linalg.solve(red_p.Qs, red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds)
             xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
             E = zeta - zr
             lyapunov = lyapunov + 0.5 * E @ red_c.Qs @ E
-            A = jnp.diag(K) + red_c.Cs + (red_c.CK if correction else 0.0)
+            A = jnp.diag(K) + red_c.Cs + (red_c.CK if use_ck else 0.0)
             stiffness = jnp.maximum(stiffness, velocity_error_rate(red_p.Qs, A))
         else:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")

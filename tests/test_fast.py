@@ -1,0 +1,191 @@
+"""The generated closed-form fast path against the autodiff reference (jaxmm.codegen, jaxmm.systems.closed_form).
+
+The reference is System.rhs itself (generic Lagrangian reduction, autodiff
+Jacobians, LU solves); the fast path is derived from its jaxpr. They must
+agree to 1e-10 at random states and along 1000-step rollouts, in every
+system and mode, with an exact model and under model mismatch.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmm
+from jaxmm import codegen
+from jaxmm.codegen import namespaces
+from jaxmm.codegen import symbolic as S
+from jaxmm.systems import closed_form as cfm
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fresh_cache(tmp_path_factory):
+    """Derive everything in this module from scratch (no closed form read from a user's disk cache)."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("JAXMM_CACHE_DIR", str(tmp_path_factory.mktemp("closed_form_cache")))
+    mp.setattr(cfm, "_CACHE", {})
+    yield
+    mp.undo()
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    both_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
+    with np.errstate(invalid="ignore"):  # inf - inf where both are +inf (no arm Frenet frame): masked
+        err = np.where(both_inf, 0.0, np.abs(a - b) / (1.0 + np.abs(a)))
+    return float(np.max(err)) if err.size else 0.0
+
+
+def _random_inputs(system, n, seed):
+    rng = np.random.default_rng(seed)
+    x0 = np.asarray(system.paper_state())
+    xs = x0 + rng.normal(0.0, 0.3, (n, x0.size))
+    xs[:, len(system.q_names) :] = rng.normal(0.0, 0.5, (n, x0.size - len(system.q_names)))
+    return jnp.asarray(xs)
+
+
+CONFIGS = [("nhnh", "dynamic"), ("nhnh", "kinematic"), ("nhh", "dynamic"), ("nhh", "kinematic")]
+
+
+@pytest.mark.parametrize("name,mode", CONFIGS)
+def test_rhs_matches_reference_at_random_states(name, mode):
+    S_ = jaxmm.get_system(name)
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    g = dataclasses.replace(g, k2=0.7, K1=13.0)  # not the paper's numbers: no special values
+    # FAST_JAX (jaxmm.fastmath's sin/cos/atan2), the namespace used on CPU; the plain-jnp and NumPy
+    # namespaces run the same source (test_numpy_namespace..., test_closed_form_of_small_functions...).
+    fast = cfm.closed_loop_rhs(S_, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                               example=(S_.paper_state(), g, p, p, task), ops=namespaces.FAST_JAX)  # fmt: skip
+    xs = _random_inputs(S_, 64, seed=sum(map(ord, name + mode)))
+    ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task, mode=mode))(xs)
+    got = jax.vmap(lambda x: fast(x, g, p, p, task))(xs)
+    errs = jax.tree_util.tree_map(_rel, ref, got)
+    assert max(jax.tree_util.tree_leaves(errs)) < 1e-10, errs
+
+
+def test_rhs_matches_reference_under_model_mismatch():
+    """Plant and controller with different parameters: the closed form keeps both pytrees apart."""
+    S_ = jaxmm.NHNH
+    g, task = S_.paper_gains(), S_.paper_task()
+    nominal = S_.Params()
+    plant = dataclasses.replace(nominal, m_p=13.0, I_w=0.08, a2=0.12)
+    fast = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=False,
+                               example=(S_.paper_state(), g, plant, nominal, task))  # fmt: skip
+    xs = _random_inputs(S_, 32, seed=3)
+    ref = jax.vmap(lambda x: S_.rhs(x, g, plant, nominal, task))(xs)
+    got = jax.vmap(lambda x: fast(x, g, plant, nominal, task))(xs)
+    assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(_rel, ref, got))) < 1e-10
+    # ... and it does read the plant: the exact-model closed form gives a different answer here
+    exact = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
+                                example=(S_.paper_state(), g, nominal, nominal, task))  # fmt: skip
+    wrong = jax.vmap(lambda x: exact(x, g, plant, nominal, task))(xs)
+    assert _rel(ref[0], wrong[0]) > 1e-3
+
+
+# Each case compiles both paths (the closed form ~30 s): the most involved loop runs by default, the rest with -m slow.
+@pytest.mark.parametrize(
+    "name,mode", [CONFIGS[0], *(pytest.param(*c, marks=pytest.mark.slow) for c in CONFIGS[1:])]
+)
+def test_rollout_matches_reference_over_1000_steps(name, mode):
+    S_ = jaxmm.get_system(name)
+    x0 = np.asarray(S_.paper_state()) + np.random.default_rng(7).normal(0, 0.05, (2, S_.n_x))
+    kw = dict(t_final=1.0, dt=1e-3, mode=mode, save_dt=0.1)
+    ref = jaxmm.Simulator(name, **kw).run(x0=x0)
+    fast = jaxmm.Simulator(name, fast=True, **kw).run(x0=x0)
+    assert ref.state.shape == fast.state.shape == (2, 11, S_.n_x)
+    assert _rel(ref.state, fast.state) < 1e-10
+    assert _rel(ref.tau, fast.tau) < 1e-10
+    for key in ("final_error", "peak_error", "max_lam_dt", "outcome"):
+        np.testing.assert_allclose(fast.summary[key], ref.summary[key], rtol=1e-9, atol=1e-12)
+
+
+def test_numpy_namespace_is_a_vectorised_numpy_rhs():
+    """The same generated source on NumPy arrays (batch, ) per scalar: equals the JAX closed form."""
+    S_ = jaxmm.NHNH
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    cf = cfm.derive(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
+                    example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+    xs = np.asarray(_random_inputs(S_, 16, seed=5))
+    xdot_np, info_np = cf(xs, g, p, task, ops=namespaces.NUMPY)
+    assert isinstance(xdot_np, np.ndarray) and xdot_np.shape == (16, S_.n_x)
+    xdot_ref, info_ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task))(jnp.asarray(xs))
+    assert _rel(xdot_ref, xdot_np) < 1e-10
+    assert _rel(info_ref.stiffness, info_np.stiffness) < 1e-10
+
+
+def test_unsupported_primitive_falls_back_to_the_reference_with_a_warning():
+    """A ParametricCurve path projects by a grid search (argmin): no closed form, so the autodiff path runs."""
+    S_ = jaxmm.NHNH
+    g, p = S_.paper_gains(), S_.Params()
+    task = dataclasses.replace(S_.paper_task(), platform_path=jaxmm.paths.ParametricCurve(
+        fn=lambda s: jnp.stack([s, 0.7 + 0.0 * s]), lo=-5.0, hi=5.0))  # fmt: skip
+    with pytest.raises(codegen.Unsupported):
+        cfm.derive(S_, mode="kinematic", coriolis="christoffel", correction=True, exact_model=True,
+                   example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+    with pytest.warns(UserWarning, match="no closed form"):
+        f = cfm.closed_loop_rhs(S_, mode="kinematic", coriolis="christoffel", correction=True, exact_model=True,
+                                example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+    x = S_.paper_state()
+    np.testing.assert_array_equal(f(x, g, p, p, task)[0], S_.rhs(x, g, p, p, task, mode="kinematic")[0])
+
+
+# --- the code generator on small functions -----------------------------------------------------------------
+
+
+def test_closed_form_of_small_functions_matches_jax():
+    def fn(a, M, b):
+        w = jnp.where(a[0] > 0.3, jnp.sin(a[1]) ** 2, jnp.cos(a[2]))
+        m = jnp.mod(a[0] - 3.0, 2 * jnp.pi)  # lax.rem + select: C fmod vs Python mod
+        return jnp.linalg.solve(M, b) * w + jnp.arctan2(a[1], a[2]) + m, jnp.cumsum(a)[::-1] @ M
+
+    rng = np.random.default_rng(0)
+    args = (jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(rng.normal(size=3)))
+    cf = codegen.closed_form(fn, *args, name="small", use_cache=False)
+    for seed in range(5):
+        r = np.random.default_rng(seed)
+        a = (jnp.asarray(r.normal(size=3) * 4), jnp.asarray(r.normal(size=(3, 3))), jnp.asarray(r.normal(size=3)))
+        for got, want in zip(cf(*a), fn(*a), strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-12)
+
+
+@pytest.mark.parametrize("n,blocks", [(3, None), (4, None), (5, [(0, 1), (2, 3, 4)])])
+def test_symbolic_solve_against_numpy(n, blocks):
+    """Cramer (n <= 3 blocks) and unpivoted elimination (SPD, n > 3) against LAPACK."""
+    rng = np.random.default_rng(n)
+    R = rng.normal(size=(n, n))
+    A = R @ R.T + n * np.eye(n) if blocks is None or n == 4 else R
+    if blocks:
+        mask = np.zeros((n, n), bool)
+        for b in blocks:
+            mask[np.ix_(b, b)] = True
+        A = np.where(mask, A, 0.0)
+    b = rng.normal(size=n)
+    x = S.solve(S.constant(A), S.constant(b))
+    np.testing.assert_allclose(np.asarray(x, float), np.linalg.solve(A, b), rtol=1e-12)
+
+
+def test_A_times_solve_folds_to_b():
+    """The computed torque fed back through B* tau is folded exactly, not multiplied out."""
+    A, b = jnp.eye(3) + 0.1, jnp.ones(3)
+    cf = codegen.closed_form(lambda A, b: A @ jnp.linalg.solve(A, b), A, b, name="fold", use_cache=False)
+    assert cf.n_temporaries == 0 and " / " not in cf.source
+    np.testing.assert_array_equal(cf(A, b), b)
+
+
+def test_unknown_primitive_is_reported():
+    with pytest.raises(codegen.Unsupported, match="while"):
+        codegen.closed_form(lambda x: jax.lax.while_loop(lambda v: v < 1.0, lambda v: v * 2.0, x), jnp.array(0.1),
+                            use_cache=False)  # fmt: skip
+
+
+def test_disk_cache_is_used_and_keyed_on_the_function(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXMM_CACHE_DIR", str(tmp_path))
+    f1 = codegen.closed_form(lambda x: jnp.sin(x) * 2.0, jnp.array(0.3), name="c")
+    files = list((tmp_path / "closed_form").glob("c_*.py"))
+    assert len(files) == 1 and files[0].read_text() == f1.source
+    f2 = codegen.closed_form(lambda x: jnp.sin(x) * 2.0, jnp.array(0.3), name="c")
+    assert f2.source == f1.source and len(list((tmp_path / "closed_form").glob("c_*.py"))) == 1
+    codegen.closed_form(lambda x: jnp.sin(x) * 3.0, jnp.array(0.3), name="c")  # another function: another file
+    assert len(list((tmp_path / "closed_form").glob("c_*.py"))) == 2
