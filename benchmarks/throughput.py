@@ -1,18 +1,47 @@
 """Rollout throughput of jaxmm against baselines (issue: performance).
 
-    .venv/bin/python benchmarks/throughput.py [--steps 100] [--batches 1,256,4096] [--repeats 3]
-                                              [--systems nhnh,nhh] [--modes dynamic,kinematic]
-                                              [--dtypes float64,float32] [--baselines] [--out FILE.json]
+Command that produced BENCHMARKS.md (see there for the exact invocations and their split):
+
+    .venv/bin/python benchmarks/throughput.py --steps 100 --batches 1,256,4096 --repeats 3 \\
+        --systems nhnh,nhh --modes dynamic,kinematic --dtypes float64,float32 \\
+        --impls reference,fast --devices 1,2 [--baselines] [--baseline-batches 256,4096] \\
+        [--warm-cache] [--child-timeout 300] [--retries 0] [--out FILE.json]
 
 Each configuration runs in a fresh subprocess (so compile time and peak
-resident memory are its own): compile time = first call minus a steady call;
-throughput = median of ``--repeats`` steady calls, reported as microseconds
-per rollout-step and rollout-steps per second. ``--baselines`` adds, on the
-same closed loop and step count: scipy ``solve_ivp`` (RK45, rtol 1e-8) per
-rollout calling the jitted single-rollout right-hand side, and diffrax's
-fixed-step RK4, vmapped, on the same right-hand side (if diffrax is
-installed). It also reports float32 against float64 end-state differences.
-Results print as a Markdown table and, with ``--out``, as JSON.
+resident memory are its own). ``--devices N`` runs that subprocess with
+``JAXMM_HOST_DEVICES=N`` (jaxmm.host_devices: N XLA host devices, the batch
+sharded over them), so 1 = one core, 2 = both cores. ``--impls``: ``reference``
+= the autodiff right-hand side, ``fast`` = ``Simulator(fast=True)``, the
+generated closed form. Implementations and device counts of one configuration
+run back to back. Timing: compile time = first call minus the median steady
+call (for ``fast`` the closed-form derivation, or its load from the disk cache,
+is timed separately as ``derive_s``); throughput = median of ``--repeats``
+steady calls, as microseconds per rollout-step and rollout-steps per second.
+Each row records the device platform and kind, the device count and
+``os.getloadavg()`` before and after.
+
+``--warm-cache`` (fast, batch > 1 only) reruns each fast configuration in a
+second fresh subprocess sharing a fresh JAX persistent compilation cache
+(``jax_compilation_cache_dir``, min compile time 0) and a fresh
+``$JAXMM_CACHE_DIR``: the first process pays derivation + XLA compile cold, the
+second loads both from disk.
+
+``--baselines`` adds, on the same closed loop (same start state after
+``initial_state``, gains, parameters, task), same dt and step count, float64:
+
+- scipy ``solve_ivp`` (RK45, rtol 1e-8, atol 1e-10), one rollout at a time,
+  calling the generated NumPy right-hand side on (n_x,) arrays (what a user
+  would otherwise write), and the same loop calling the jitted JAX reference
+  right-hand side; time per step-equivalent = wall / (rollouts * steps);
+- NumPy-vectorised fixed-step RK4 over the batch, generated NumPy right-hand side;
+- diffrax ``diffeqsolve`` (``RK4()``, constant step dt, ``SaveAt(t1=True)``),
+  vmapped over the batch, jitted, on the project's closed-form (fast) right-hand
+  side and on the reference right-hand side, on 1 and 2 host devices (batch
+  sharded as Simulator shards it).
+
+It also reports float32 against float64 end-state differences for the same
+rollouts (max over the batch and the state), fast against reference and 1
+against 2 devices. Results print as Markdown tables and, with ``--out``, as JSON.
 """
 
 from __future__ import annotations
@@ -24,30 +53,64 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
+import numpy as np
 
-def _setup(dtype):
+_TMP = None  # folder the children write end states to
+CHILD_TIMEOUT = 300  # seconds per subprocess (--child-timeout)
+RETRIES = 0  # extra attempts after a timeout (--retries)
+
+
+def _setup(dtype, jax_cache=None):
     import jax
 
+    import jaxmm  # noqa: F401  (sets the host-device flag before the CPU backend starts)
+
     jax.config.update("jax_enable_x64", dtype == "float64")
+    if jax_cache:
+        jax.config.update("jax_compilation_cache_dir", jax_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return jax
 
 
-def _batch_x0(system, B, jnp, jax, dtype):
-    x = jnp.tile(system.paper_state(), (B, 1))
-    noise = 1e-2 * jax.random.normal(jax.random.PRNGKey(0), x.shape)
-    return (x + noise).astype(dtype)
+def _device_info(jax):
+    d = jax.devices()
+    return dict(platform=d[0].platform, device_kind=d[0].device_kind, n_devices=len(d))
 
 
-def bench_one(system_name, mode, B, dtype, steps, repeats, dt=1e-3):
-    jax = _setup(dtype)
-    import jax.numpy as jnp
+def _rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
+
+def _batch_x0(system, B, dtype, seed=0):
+    """B start states: the paper start plus N(0, 1e-2) noise (the same for every implementation and dtype)."""
+    x = np.tile(np.asarray(system.paper_state(), np.float64), (B, 1))
+    x = x + 1e-2 * np.random.default_rng(seed).standard_normal(x.shape)
+    return x.astype(dtype)
+
+
+def bench_one(system_name, mode, B, dtype, steps, repeats, impl, save, dt=1e-3, jax_cache=None):
+    jax = _setup(dtype, jax_cache)
     import jaxmm
 
-    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype)
-    x0 = _batch_x0(sim.system, B, jnp, jax, dtype) if B > 1 else sim.system.paper_state().astype(dtype)
+    load0 = os.getloadavg()
+    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype, fast=impl == "fast")
+    S = sim.system
+    x0 = _batch_x0(S, B, dtype) if B > 1 else np.asarray(S.paper_state(), dtype)
+    derive_s = 0.0
+    if impl == "fast":
+        from jaxmm.systems.closed_form import derive
+
+        t = sim.templates()
+        cast = lambda tree: jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), tree)  # noqa: E731
+        t0 = time.perf_counter()
+        derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+               example=(x0.reshape(-1, S.n_x)[0], cast(t["gains"]), cast(t["plant"]), cast(t["plant"]),
+                        cast(t["task"])))  # fmt: skip
+        derive_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     r = sim.run(x0=x0)
     first = time.perf_counter() - t0
@@ -56,85 +119,215 @@ def bench_one(system_name, mode, B, dtype, steps, repeats, dt=1e-3):
         t0 = time.perf_counter()
         r = sim.run(x0=x0 + (i + 1) * 1e-6)
         times.append(time.perf_counter() - t0)
+    # the end states of the last call (x0 + repeats * 1e-6), for the cross-comparisons
+    np.save(save, np.asarray(r.state[..., -1, :], np.float64))
     med = statistics.median(times)
     us = med / (B * sim.n_steps) * 1e6
-    return dict(system=system_name, mode=mode, batch=B, dtype=dtype, steps=sim.n_steps, compile_s=first - med,
-                median_s=med, us_per_rollout_step=us, rollout_steps_per_s=1e6 / us,
-                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                end_state=r.state[..., -1, :].reshape(-1).tolist()[: sim.system.n_x],
-                device=str(jax.devices()[0]))  # fmt: skip
+    return dict(kind="jaxmm", system=system_name, mode=mode, batch=B, dtype=dtype, impl=impl, steps=sim.n_steps,
+                compile_s=first - med, derive_s=derive_s, median_s=med, times_s=times, us_per_rollout_step=us,
+                rollout_steps_per_s=1e6 / us, peak_rss_mb=_rss_mb(), n_traces=sim.n_traces,
+                load_before=load0, load_after=os.getloadavg(), jax_cache=bool(jax_cache), save=save,
+                **_device_info(jax))  # fmt: skip
 
 
-def bench_scipy(system_name, steps, n_rollouts=3, dt=1e-3):
+def _loop(system_name, mode, dtype="float64", dt=1e-3, steps=100):
+    """The Simulator's closed loop as plain values: (sim, gains, plant, task) as NumPy trees."""
+    import jax
+
+    import jaxmm
+
+    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype)
+    t = jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), sim.templates())
+    return sim, t["gains"], t["plant"], t["task"]
+
+
+def _start_states(S, B, g, p, task, mode):
+    """Rollout start states exactly as the Simulator forms them (initial_state of the noisy paper start)."""
+    import jax
+
+    x0 = _batch_x0(S, B, "float64")
+    f = jax.jit(jax.vmap(lambda x: S.initial_state(x, g, p, task, mode)))
+    return np.asarray(f(x0))
+
+
+def _numpy_rhs(S, mode, g, p, task, x_example):
+    from jaxmm.codegen import namespaces
+    from jaxmm.systems.closed_form import derive
+
+    cf = derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                example=(x_example, g, p, p, task))  # fmt: skip
+    f = lambda x: cf(x, g, p, task, ops=namespaces.NUMPY)[0]  # noqa: E731
+    # one rollout: called on (1, n_x) (these runs predate the fix of unbatched NumPy calls in
+    # ClosedForm.__call__; kept so the measured code path stays the one in BENCHMARKS.md)
+    return lambda x: f(x) if x.ndim == 2 else f(x[None])[0]
+
+
+def bench_scipy(system_name, mode, steps, n_rollouts=3, dt=1e-3, rhs="numpy"):
     jax = _setup("float64")
-    import numpy as np
     from scipy.integrate import solve_ivp
 
-    import jaxmm
-
-    S = jaxmm.get_system(system_name)
-    g, p, task = S.paper_gains(), S.Params(), S.paper_task()
-    f = jax.jit(lambda x: S.rhs(x, g, p, p, task)[0])
-    f(S.paper_state()).block_until_ready()
-    rhs = lambda t, x: np.asarray(f(x))  # noqa: E731
-    times = []
-    for i in range(n_rollouts):
-        x0 = np.asarray(S.paper_state()) + 1e-3 * i
+    load0 = os.getloadavg()
+    sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
+    S = sim.system
+    xs = _start_states(S, n_rollouts, g, p, task, mode)
+    if rhs == "numpy":
+        f = _numpy_rhs(S, mode, g, p, task, xs[0])
+        fun = lambda t, x: f(x)  # noqa: E731
+        label = "scipy solve_ivp RK45 rtol 1e-8 atol 1e-10, per rollout, generated NumPy rhs"
+    else:
+        fj = jax.jit(lambda x: S.rhs(x, g, p, p, task, mode=mode)[0])
+        fj(xs[0]).block_until_ready()
+        fun = lambda t, x: np.asarray(fj(x))  # noqa: E731
+        label = "scipy solve_ivp RK45 rtol 1e-8 atol 1e-10, per rollout, jitted JAX reference rhs"
+    fun(0.0, xs[0])
+    times, nfev, ends = [], [], []
+    for x0 in xs:
         t0 = time.perf_counter()
-        solve_ivp(rhs, (0.0, steps * dt), x0, method="RK45", rtol=1e-8, atol=1e-8)
+        sol = solve_ivp(fun, (0.0, steps * dt), x0, method="RK45", rtol=1e-8, atol=1e-10)
         times.append(time.perf_counter() - t0)
+        nfev.append(sol.nfev)
+        ends.append(sol.y[:, -1])
     us = statistics.median(times) / steps * 1e6
-    return dict(system=system_name, baseline="scipy solve_ivp RK45 rtol 1e-8, per rollout (jitted JAX rhs)",
-                us_per_rollout_step=us, steps=steps)  # fmt: skip
+    return dict(kind="baseline", baseline=f"scipy-{rhs}", label=label, system=system_name, mode=mode, batch=1,
+                n_rollouts=n_rollouts, steps=steps, times_s=times, nfev=nfev, us_per_rollout_step=us,
+                rollout_steps_per_s=1e6 / us, end_states=np.asarray(ends).tolist(), load_before=load0,
+                load_after=os.getloadavg(), peak_rss_mb=_rss_mb(), **_device_info(jax))  # fmt: skip
 
 
-def bench_diffrax(system_name, B, steps, repeats, dt=1e-3):
+def bench_numpy_rk4(system_name, mode, B, steps, repeats, dt=1e-3):
     jax = _setup("float64")
-    import jax.numpy as jnp
+    load0 = os.getloadavg()
+    sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
+    S = sim.system
+    x0 = _start_states(S, B, g, p, task, mode)
+    f = _numpy_rhs(S, mode, g, p, task, x0[0])
 
-    try:
-        import diffrax
-    except ImportError:
-        return dict(system=system_name, baseline="diffrax", skipped="diffrax not installed")
-    import jaxmm
+    def run(x):
+        for _ in range(steps):
+            k1 = f(x)
+            k2 = f(x + 0.5 * dt * k1)
+            k3 = f(x + 0.5 * dt * k2)
+            k4 = f(x + dt * k3)
+            x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
 
-    S = jaxmm.get_system(system_name)
-    g, p, task = S.paper_gains(), S.Params(), S.paper_task()
-    term = diffrax.ODETerm(lambda t, y, args: S.rhs(y, g, p, p, task)[0])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        xe = run(x0)
+        times.append(time.perf_counter() - t0)
+    us = statistics.median(times) / (B * steps) * 1e6
+    return dict(kind="baseline", baseline="numpy-rk4", label="NumPy-vectorised RK4 over the batch, generated "
+                "NumPy rhs", system=system_name, mode=mode, batch=B, steps=steps, times_s=times,
+                us_per_rollout_step=us, rollout_steps_per_s=1e6 / us, end_states=xe[:4].tolist(),
+                load_before=load0, load_after=os.getloadavg(), peak_rss_mb=_rss_mb(), **_device_info(jax))  # fmt: skip
 
-    def one(x0):
-        sol = diffrax.diffeqsolve(term, diffrax.RK4(), 0.0, steps * dt, dt, x0, saveat=diffrax.SaveAt(t1=True),
+
+def _diffrax_rk4():
+    """Classical RK4 as a diffrax explicit Runge-Kutta solver (diffrax 0.7 ships no RK4 class)."""
+    import diffrax
+
+    class RK4(diffrax.AbstractERK):
+        tableau = diffrax.ButcherTableau(
+            c=np.array([0.5, 0.5, 1.0]), b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]), b_error=np.zeros(4),
+            a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])))  # fmt: skip
+        interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+        def order(self, terms):
+            return 4
+
+    return RK4()
+
+
+def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
+    jax = _setup("float64")
+    import diffrax
+
+    from jaxmm.host_devices import batch_sharding
+    from jaxmm.systems.closed_form import closed_loop_rhs
+
+    load0 = os.getloadavg()
+    sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
+    S = sim.system
+    x0 = _start_states(S, B, g, p, task, mode)
+    if rhs == "fast":
+        f = closed_loop_rhs(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                            example=(x0[0], g, p, p, task))  # fmt: skip
+    else:
+        f = lambda x, g, p, n, t: S.rhs(x, g, p, n, t, mode=mode)  # noqa: E731
+    term = diffrax.ODETerm(lambda t, y, args: f(y, g, p, p, task)[0])
+    solver = diffrax.RK4() if hasattr(diffrax, "RK4") else _diffrax_rk4()
+
+    def one(x):
+        sol = diffrax.diffeqsolve(term, solver, 0.0, steps * dt, dt, x, saveat=diffrax.SaveAt(t1=True),
                                   stepsize_controller=diffrax.ConstantStepSize(), max_steps=steps + 1)  # fmt: skip
         return sol.ys[-1]
 
-    f = jax.jit(jax.vmap(one))
-    x0 = _batch_x0(S, B, jnp, jax, "float64")
-    f(x0).block_until_ready()
+    fn = jax.jit(jax.vmap(one))
+    sh = batch_sharding(B)
+    put = (lambda a: jax.device_put(a, sh)) if sh is not None else (lambda a: a)  # noqa: E731
+    t0 = time.perf_counter()
+    fn(put(x0)).block_until_ready()
+    first = time.perf_counter() - t0
     times = []
     for i in range(repeats):
+        xi = put(x0 + (i + 1) * 1e-6)
         t0 = time.perf_counter()
-        f(x0 + (i + 1) * 1e-6).block_until_ready()
+        xe = fn(xi).block_until_ready()
         times.append(time.perf_counter() - t0)
-    us = statistics.median(times) / (B * steps) * 1e6
-    return dict(system=system_name, baseline=f"diffrax RK4 fixed step, vmapped, batch {B}", us_per_rollout_step=us)
+    med = statistics.median(times)
+    us = med / (B * steps) * 1e6
+    return dict(kind="baseline", baseline=f"diffrax-{rhs}", label=f"diffrax RK4 constant step, vmapped, {rhs} rhs",
+                system=system_name, mode=mode, batch=B, steps=steps, times_s=times, compile_s=first - med,
+                us_per_rollout_step=us, rollout_steps_per_s=1e6 / us, sharded=sh is not None,
+                end_states=np.asarray(xe[:4]).tolist(), load_before=load0, load_after=os.getloadavg(),
+                peak_rss_mb=_rss_mb(), **_device_info(jax))  # fmt: skip
 
 
 def _child(argv):
     kind, *rest = argv
-    fn = {"jaxmm": bench_one, "scipy": bench_scipy, "diffrax": bench_diffrax}[kind]
-    args = json.loads(rest[0])
-    print(json.dumps(fn(**args)))
+    fn = {"jaxmm": bench_one, "scipy": bench_scipy, "numpy_rk4": bench_numpy_rk4, "diffrax": bench_diffrax}[kind]
+    print(json.dumps(fn(**json.loads(rest[0]))))
 
 
-def _run_child(kind, **kw):
-    out = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(kw)], capture_output=True, text=True,
-                         env=dict(os.environ))  # fmt: skip
+def _run_child(kind, devices=None, env=None, **kw):
+    e = dict(os.environ)
+    # the device count comes from $JAXMM_HOST_DEVICES alone (an explicit XLA flag would win over it)
+    e["XLA_FLAGS"] = " ".join(f for f in e.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f)
+    if devices is not None:
+        e["JAXMM_HOST_DEVICES"] = str(devices)
+    e.update(env or {})
+    for attempt in range(1, RETRIES + 2):
+        t0 = time.perf_counter()
+        try:
+            out = subprocess.run([sys.executable, __file__, "--child", kind, json.dumps(kw)], capture_output=True,
+                                 text=True, env=e, timeout=CHILD_TIMEOUT)  # fmt: skip
+            break
+        except subprocess.TimeoutExpired:
+            # seen in BENCHMARKS.md: an XLA CPU execution that never completes (every thread idle)
+            print(f"<!-- {kind} {kw} timed out after {CHILD_TIMEOUT} s (attempt {attempt}) -->", flush=True)
+            if attempt == RETRIES + 1:
+                return dict(kind=kind, **kw, devices=devices, error=[f"hung: timed out after {CHILD_TIMEOUT} s "
+                                                                     f"({attempt} attempts)"])  # fmt: skip
+    wall = time.perf_counter() - t0
     if out.returncode != 0:
-        return dict(kind=kind, **kw, error=out.stderr.strip().splitlines()[-1:])
-    return json.loads(out.stdout.strip().splitlines()[-1])
+        return dict(kind=kind, **kw, devices=devices, error=out.stderr.strip().splitlines()[-3:])
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r["process_wall_s"] = wall
+    r["devices_requested"] = devices
+    return r
+
+
+def _load(r):
+    return f"{r['load_before'][0]:.1f}/{r['load_after'][0]:.1f}"
+
+
+def _save_path(sysname, mode, dtype, B, impl, dev):
+    return os.path.join(_TMP, f"{sysname}_{mode}_{dtype}_{B}_{impl}_{dev}.npy")
 
 
 def main():
+    global _TMP, CHILD_TIMEOUT, RETRIES
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         return _child(sys.argv[2:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -144,42 +337,121 @@ def main():
     ap.add_argument("--systems", default="nhnh,nhh")
     ap.add_argument("--modes", default="dynamic,kinematic")
     ap.add_argument("--dtypes", default="float64,float32")
+    ap.add_argument("--impls", default="reference,fast")
+    ap.add_argument("--devices", default="1,2", help="host-device counts (JAXMM_HOST_DEVICES); batch 1 uses 1")
+    ap.add_argument("--warm-cache", action="store_true")
     ap.add_argument("--baselines", action="store_true")
+    ap.add_argument("--baseline-batches", default="256,4096")
+    ap.add_argument("--baseline-modes", default=None, help="modes for the baselines (default: --modes)")
+    ap.add_argument("--scipy-rollouts", type=int, default=3)
+    ap.add_argument("--no-jaxmm", action="store_true", help="baselines only")
+    ap.add_argument("--child-timeout", type=float, default=300, help="seconds per subprocess")
+    ap.add_argument("--retries", type=int, default=0, help="extra attempts after a timeout")
     ap.add_argument("--out")
     a = ap.parse_args()
+    CHILD_TIMEOUT, RETRIES = a.child_timeout, a.retries
+    _TMP = tempfile.mkdtemp(prefix="jaxmm_bench_")
+    systems, modes, dtypes = a.systems.split(","), a.modes.split(","), a.dtypes.split(",")
+    impls, devices = a.impls.split(","), [int(d) for d in a.devices.split(",")]
+    all_batches = [int(b) for b in a.batches.split(",")]
+    batches = all_batches if not a.no_jaxmm else []
     rows = []
-    print("| system | mode | batch | dtype | us/rollout-step | rollout-steps/s | compile s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|")
-    for sysname in a.systems.split(","):
-        for mode in a.modes.split(","):
-            for dtype in a.dtypes.split(","):
-                for B in map(int, a.batches.split(",")):
-                    r = _run_child("jaxmm", system_name=sysname, mode=mode, B=B, dtype=dtype, steps=a.steps,
-                                   repeats=a.repeats)  # fmt: skip
-                    rows.append(r)
-                    if "error" in r:
-                        print(f"| {sysname} | {mode} | {B} | {dtype} | error: {r['error']} | | | |", flush=True)
-                        continue
-                    print(f"| {sysname} | {mode} | {B} | {dtype} | {r['us_per_rollout_step']:.3g} | "
-                          f"{r['rollout_steps_per_s']:.3g} | {r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} |",
-                          flush=True)  # fmt: skip
-    # float32 vs float64 end-state differences (batch 1: the paper start)
-    import numpy as np
-
-    for sysname in a.systems.split(","):
-        for mode in a.modes.split(","):
-            same = [r for r in rows if r.get("system") == sysname and r.get("mode") == mode]
-            e = {r["dtype"]: np.array(r["end_state"]) for r in same if r.get("batch") == 1 and "error" not in r}
-            if len(e) == 2:
-                d = float(np.max(np.abs(e["float32"] - e["float64"])))
-                print(f"float32 vs float64 end state, {sysname} {mode}, {a.steps} steps: max |diff| = {d:.3g}")
-                rows.append(dict(system=sysname, mode=mode, float32_vs_float64_max_abs=d, steps=a.steps))
+    print(f"load average at start: {os.getloadavg()}")
+    print("| system | mode | batch | dtype | impl | devices | us/rollout-step | rollout-steps/s | compile s | "
+          "derive s | peak RSS MB | device | load before/after |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for sysname in systems:
+        for mode in modes:
+            for dtype in dtypes:
+                for B in batches:
+                    for impl in impls:
+                        for dev in devices if B > 1 else devices[:1]:
+                            save = _save_path(sysname, mode, dtype, B, impl, dev)
+                            kw = dict(system_name=sysname, mode=mode, B=B, dtype=dtype, steps=a.steps,
+                                      repeats=a.repeats, impl=impl, save=save)  # fmt: skip
+                            r = _run_child("jaxmm", devices=dev, **kw)
+                            rows.append(r)
+                            if "error" in r:
+                                print(f"| {sysname} | {mode} | {B} | {dtype} | {impl} | {dev} | error: {r['error']} |",
+                                      flush=True)  # fmt: skip
+                                continue
+                            print(f"| {sysname} | {mode} | {B} | {dtype} | {impl} | {r['n_devices']} | "
+                                  f"{r['us_per_rollout_step']:.3g} | {r['rollout_steps_per_s']:.3g} | "
+                                  f"{r['compile_s']:.1f} | {r['derive_s']:.1f} | {r['peak_rss_mb']:.0f} | "
+                                  f"{r['platform']} {r['device_kind']} | {_load(r)} |", flush=True)  # fmt: skip
+    if a.warm_cache:
+        print("\nCompile with cold and warm on-disk caches (fresh JAX compilation cache + fresh JAXMM_CACHE_DIR):")
+        print("| system | mode | batch | dtype | devices | process | derive s | compile s | load |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for sysname in systems:
+            for mode in modes:
+                for dtype in dtypes:
+                    for B in [b for b in all_batches if b > 1][-1:]:
+                        dev = devices[-1]
+                        d = tempfile.mkdtemp(prefix="jaxmm_cc_")
+                        env = dict(JAXMM_CACHE_DIR=os.path.join(d, "jaxmm"))
+                        for which in ("cold", "warm"):
+                            kw = dict(system_name=sysname, mode=mode, B=B, dtype=dtype, steps=a.steps, repeats=1,
+                                      impl="fast", save=os.path.join(d, f"{which}.npy"),
+                                      jax_cache=os.path.join(d, "xla"))  # fmt: skip
+                            r = _run_child("jaxmm", devices=dev, env=env, **kw)
+                            r["cache"] = which
+                            rows.append(r)
+                            if "error" in r:
+                                print(f"| {sysname} | {mode} | {B} | {dtype} | {dev} | {which} | error: {r['error']} |")
+                                continue
+                            print(f"| {sysname} | {mode} | {B} | {dtype} | {r['n_devices']} | {which} | "
+                                  f"{r['derive_s']:.1f} | {r['compile_s']:.1f} | {_load(r)} |", flush=True)  # fmt: skip
+    # cross-comparisons of end states (the same rollouts, x0 + repeats * 1e-6)
+    print("\nEnd-state differences, same rollouts (max |diff| over batch and state):")
+    ends = {}
+    for r in rows:
+        if r.get("kind") == "jaxmm" and "error" not in r and not r.get("jax_cache"):
+            key = (r["system"], r["mode"], r["dtype"], r["batch"], r["impl"], r["devices_requested"])
+            ends[key] = np.load(_save_path(*key))
+    for (s, m, dt_, B, impl, dev), e in sorted(ends.items()):
+        if dt_ == "float32" and (s, m, "float64", B, impl, dev) in ends:
+            d = float(np.max(np.abs(e - ends[(s, m, "float64", B, impl, dev)])))
+            print(f"- float32 vs float64: {s} {m} batch {B} {impl} devices {dev}, {a.steps} steps: {d:.3g}")
+            rows.append(dict(kind="diff", what="float32-float64", system=s, mode=m, batch=B, impl=impl, devices=dev,
+                             max_abs=d, steps=a.steps))  # fmt: skip
+        if impl == "fast" and (s, m, dt_, B, "reference", dev) in ends:
+            d = float(np.max(np.abs(e - ends[(s, m, dt_, B, "reference", dev)])))
+            print(f"- fast vs reference: {s} {m} batch {B} {dt_} devices {dev}: {d:.3g}")
+            rows.append(dict(kind="diff", what="fast-reference", system=s, mode=m, batch=B, dtype=dt_, devices=dev,
+                             max_abs=d, steps=a.steps))  # fmt: skip
+        if dev != 1 and (s, m, dt_, B, impl, 1) in ends:
+            d = float(np.max(np.abs(e - ends[(s, m, dt_, B, impl, 1)])))
+            print(f"- {dev} vs 1 devices: {s} {m} batch {B} {dt_} {impl}: {d:.3g}")
+            rows.append(dict(kind="diff", what=f"devices{dev}-devices1", system=s, mode=m, batch=B, dtype=dt_,
+                             impl=impl, max_abs=d, steps=a.steps))  # fmt: skip
     if a.baselines:
-        for sysname in a.systems.split(","):
-            for r in (_run_child("scipy", system_name=sysname, steps=a.steps),
-                      _run_child("diffrax", system_name=sysname, B=256, steps=a.steps, repeats=a.repeats)):  # fmt: skip
-                rows.append(r)
-                print(json.dumps(r), flush=True)
+        print("\nBaselines (float64, same closed loop, dt and step count):")
+        print("| system | mode | baseline | batch | devices | us/rollout-step | rollout-steps/s | compile s | "
+              "peak RSS MB | load before/after |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        bmodes = (a.baseline_modes or a.modes).split(",")
+        bb = [int(b) for b in a.baseline_batches.split(",")]
+        for sysname in systems:
+            for mode in bmodes:
+                jobs = [("scipy", None, dict(rhs="numpy", n_rollouts=a.scipy_rollouts)),
+                        ("scipy", None, dict(rhs="jax", n_rollouts=a.scipy_rollouts))]  # fmt: skip
+                jobs += [("numpy_rk4", None, dict(B=B, repeats=a.repeats)) for B in bb]
+                jobs += [("diffrax", dev, dict(B=B, repeats=a.repeats, rhs=rhs))
+                         for B in bb for rhs in ("fast", "reference") for dev in devices]  # fmt: skip
+                for kind, dev, kw in jobs:
+                    r = _run_child(kind, devices=dev if dev is not None else 1, system_name=sysname, mode=mode,
+                                   steps=a.steps, **kw)  # fmt: skip
+                    rows.append(r)
+                    name = r.get("baseline", kind)
+                    if "error" in r:
+                        print(f"| {sysname} | {mode} | {name} | {kw.get('B', 1)} | {dev} | error: {r['error']} |",
+                              flush=True)  # fmt: skip
+                        continue
+                    c = f"{r['compile_s']:.1f}" if "compile_s" in r else ""
+                    print(f"| {sysname} | {mode} | {name} | {r['batch']} | {r['n_devices']} | "
+                          f"{r['us_per_rollout_step']:.4g} | {r['rollout_steps_per_s']:.3g} | {c} | "
+                          f"{r['peak_rss_mb']:.0f} | {_load(r)} |", flush=True)  # fmt: skip
     if a.out:
         with open(a.out, "w") as f:
             json.dump(rows, f, indent=1)

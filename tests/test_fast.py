@@ -113,6 +113,10 @@ def test_numpy_namespace_is_a_vectorised_numpy_rhs():
     xdot_ref, info_ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task))(jnp.asarray(xs))
     assert _rel(xdot_ref, xdot_np) < 1e-10
     assert _rel(info_ref.stiffness, info_np.stiffness) < 1e-10
+    # one unbatched state (the per-rollout NumPy rhs a scipy loop calls): scalar outputs stay 0-d
+    xdot1, info1 = cf(xs[0], g, p, task, ops=namespaces.NUMPY)
+    assert xdot1.shape == (S_.n_x,) and info1.lyapunov.shape == ()
+    np.testing.assert_allclose(xdot1, xdot_np[0], rtol=1e-14, atol=1e-14)
 
 
 def test_unsupported_primitive_falls_back_to_the_reference_with_a_warning():

@@ -80,7 +80,7 @@ class ClosedForm:
             k += size
             batch = part[0].shape if part else ()
             arr = xp.stack(part, axis=-1) if part else xp.zeros((*batch, 0))
-            res.append(arr.reshape(*batch, *shape).astype(dtype))
+            res.append(arr.reshape((*batch, *shape)).astype(dtype))
         return jax.tree_util.tree_unflatten(self.out_tree, res)
 
 

@@ -17,6 +17,7 @@ SymPy assumption machinery is involved.
 from __future__ import annotations
 
 import math
+import threading
 from fractions import Fraction
 
 import numpy as np
@@ -356,12 +357,19 @@ def _as_bool(p):
 # Results of closed-form solves, id(x) -> (A, b, x): lets A @ solve(A, b) fold to b exactly (the
 # computed torque tau = B*^-1 r fed back through B* tau in the plant), instead of multiplying out
 # Cramer's rule. Identity (not equality) of the arrays: the jaxpr's own variables, read from the env.
-_SOLVED: dict[int, tuple] = {}
+# Per thread, so evaluations on different threads do not see each other's solves.
+_STATE = threading.local()
+
+
+def _solved() -> dict:
+    if not hasattr(_STATE, "solved"):
+        _STATE.solved = {}
+    return _STATE.solved
 
 
 def _dot_general(x, y, *, dimension_numbers, **_):
     (lc, rc), (lb, rb) = dimension_numbers
-    hit = _SOLVED.get(id(y))
+    hit = _solved().get(id(y))
     if hit is not None and hit[0] is x and hit[2] is y and x.ndim == 2 and y.ndim == 1 and not lb:
         if tuple(lc) == (1,) and tuple(rc) == (0,):
             return hit[1]
@@ -553,11 +561,11 @@ class _LazyLU:
 
 def evaluate(closed_jaxpr, *args) -> list[np.ndarray]:
     """Evaluate a ClosedJaxpr on object arrays of SymPy expressions; returns its outputs."""
-    _SOLVED.clear()
+    _solved().clear()
     try:
         return _eval_top(closed_jaxpr, args)
     finally:
-        _SOLVED.clear()
+        _solved().clear()
 
 
 def _eval_top(closed_jaxpr, args):
@@ -634,5 +642,5 @@ def _linear_solve(params, ins):
     if len(mv_consts) == 1 and mv_consts[0].shape == A.shape and all(
         mv_consts[0][i, j] == A[i, j] for i in range(n) for j in range(n)
     ):
-        _SOLVED[id(x)] = (mv_consts[0], b, x)  # matvec is "A @ v" with A this very array
+        _solved()[id(x)] = (mv_consts[0], b, x)  # matvec is "A @ v" with A this very array
     return [x]

@@ -18,6 +18,7 @@ are batched and swept exactly as on the reference path.
 from __future__ import annotations
 
 import functools
+import threading
 import warnings
 
 import jax
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 from ..codegen import ClosedForm, Unsupported, closed_form, namespaces
 
 _CACHE: dict = {}
+_LOCK = threading.RLock()
 
 
 def _struct(tree):
@@ -38,6 +40,12 @@ def derive(system, *, mode, coriolis, correction, exact_model, example) -> Close
     x, gains, plant, nominal, task = _struct(example)
     leaves, tree = jax.tree_util.tree_flatten((x, gains, plant, nominal, task))
     key = (system.name, mode, coriolis, correction, exact_model, tree, tuple((v.shape, v.dtype) for v in leaves))
+    with _LOCK:  # sweeps trace on one thread per host device: derive once, not once per thread
+        return _derive_locked(system, key, mode, coriolis, correction, exact_model, (x, gains, plant, nominal, task))
+
+
+def _derive_locked(system, key, mode, coriolis, correction, exact_model, example):
+    x, gains, plant, nominal, task = example
     if key not in _CACHE:
         opts = dict(mode=mode, coriolis=coriolis, correction=correction)
         tag = f"{system.name}_{mode}_{coriolis}{'' if correction else '_nock'}{'_exact' if exact_model else ''}"
