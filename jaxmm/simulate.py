@@ -131,11 +131,13 @@ class Simulator:
       dtype: "float64" (default; needs ``jax.config.update("jax_enable_x64", True)``)
         or "float32".
       fast: evaluate the closed loop through its generated closed form
-        (:mod:`jaxmm.systems.closed_form`; same function, about 5x faster per
-        step, agreement with the autodiff path tested to 1e-10; the first
-        trace derives it, seconds, then it is cached on disk).
+        (:mod:`jaxmm.systems.closed_form`; same function, 3-13x faster per
+        step in BENCHMARKS.md, agreement with the autodiff path tested to
+        1e-10; its first trace derives it, about 10 s, then it is cached on
+        disk; XLA compiles it in 6-38 s against 4-14 s).
       shard: split batches over the CPU host devices (:mod:`jaxmm.host_devices`)
-        when the batch divides evenly; results are the same either way.
+        when the batch divides evenly. Results agree with one device to
+        rounding (1e-16 to 1e-15), not always bit for bit.
     """
 
     def __init__(self, system, *, t_final, dt, mode="dynamic", save_dt=None, coriolis="christoffel",
