@@ -12,9 +12,14 @@ backend starts; ``JAXMM_HOST_DEVICES=1`` opts out), so batches use every
 core: see :mod:`jaxmm.host_devices`.
 """
 
+import warnings as _warnings
+
 from . import host_devices as _host_devices
 
-_host_devices.configure()
+try:
+    _host_devices.configure()
+except ValueError as _e:  # a bad $JAXMM_HOST_DEVICES must not make the package unimportable
+    _warnings.warn(f"jaxmm: {_e}; using XLA's default (one CPU device)", stacklevel=2)
 
 from . import diagnostics, paths  # noqa: E402
 from .errors import InputError  # noqa: E402
