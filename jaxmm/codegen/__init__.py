@@ -73,12 +73,12 @@ class ClosedForm:
             scalars += [flat[..., i] for i in range(flat.shape[-1])]
         outs = self.func(ops, *scalars)
         outs = xp.broadcast_arrays(*[xp.asarray(o) for o in outs])
+        batch = outs[0].shape if outs else ()
         res, k = [], 0
         for shape, dtype in zip(self.out_shapes, self.out_dtypes, strict=True):
             size = int(np.prod(shape))
             part = outs[k : k + size]
             k += size
-            batch = part[0].shape if part else ()
             arr = xp.stack(part, axis=-1) if part else xp.zeros((*batch, 0))
             res.append(arr.reshape((*batch, *shape)).astype(dtype))
         return jax.tree_util.tree_unflatten(self.out_tree, res)
