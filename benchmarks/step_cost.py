@@ -41,7 +41,8 @@ def child(variant, system, B, steps, dt=1e-3):
 
     S = jaxmm.get_system(system)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
-    x = np.tile(np.asarray(S.paper_state()), (B, 1)) + 1e-2 * np.random.default_rng(0).standard_normal((B, S.n_x))
+    noise = 1e-2 * np.random.default_rng(0).standard_normal((B, S.n_x))
+    x = np.tile(np.asarray(S.paper_state()), (B, 1)) + noise
     if variant == "rollout-no-summaries":
         I._summ.update = lambda acc, k, x, info, **kw: acc
 
@@ -66,7 +67,8 @@ def child(variant, system, B, steps, dt=1e-3):
         times.append(time.perf_counter() - t0)
     med = statistics.median(times)
     return dict(variant=variant, system=system, batch=B, steps=steps, devices=len(jax.devices()),
-                us_per_rollout_step=med / (B * steps) * 1e6, compile_s=first - med, load=os.getloadavg()[0])  # fmt: skip
+                us_per_rollout_step=med / (B * steps) * 1e6, compile_s=first - med,
+                load=os.getloadavg()[0])  # fmt: skip
 
 
 def main():

@@ -156,10 +156,7 @@ def _numpy_rhs(S, mode, g, p, task, x_example):
 
     cf = derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
                 example=(x_example, g, p, p, task))  # fmt: skip
-    f = lambda x: cf(x, g, p, task, ops=namespaces.NUMPY)[0]  # noqa: E731
-    # one rollout: called on (1, n_x) (these runs predate the fix of unbatched NumPy calls in
-    # ClosedForm.__call__; kept so the measured code path stays the one in BENCHMARKS.md)
-    return lambda x: f(x) if x.ndim == 2 else f(x[None])[0]
+    return lambda x: cf(x, g, p, task, ops=namespaces.NUMPY)[0]  # x (n_x,) or (batch, n_x)
 
 
 def bench_scipy(system_name, mode, steps, n_rollouts=3, dt=1e-3, rhs="numpy"):
@@ -202,13 +199,11 @@ def bench_numpy_rk4(system_name, mode, B, steps, repeats, dt=1e-3):
     x0 = _start_states(S, B, g, p, task, mode)
     f = _numpy_rhs(S, mode, g, p, task, x0[0])
 
+    from jaxmm import rk4_step  # plain arithmetic on f's values: runs on NumPy arrays as they are
+
     def run(x):
         for _ in range(steps):
-            k1 = f(x)
-            k2 = f(x + 0.5 * dt * k1)
-            k3 = f(x + 0.5 * dt * k2)
-            k4 = f(x + dt * k3)
-            x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            x, _ = rk4_step(lambda y: (f(y), None), x, dt)
         return x
 
     times = []

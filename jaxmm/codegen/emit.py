@@ -61,9 +61,8 @@ class Printer:
         if func in _CMP:
             a, b = e.args
             return f"({self(a)} {_CMP[func]} {self(b)})"
-        for f, name in _FUNCS.items():
-            if func is f:
-                return f"_m.{name}({', '.join(self(a) for a in e.args)})"
+        if func in _FUNCS:
+            return f"_m.{_FUNCS[func]}({', '.join(self(a) for a in e.args)})"
         raise S.Unsupported(f"no printer for {func.__name__}")
 
     def _mul(self, e):

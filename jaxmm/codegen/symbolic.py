@@ -17,6 +17,7 @@ SymPy assumption machinery is involved.
 from __future__ import annotations
 
 import math
+import operator
 import threading
 from fractions import Fraction
 
@@ -55,32 +56,18 @@ class _Op(sp.Function):
         return None
 
 
-def _boolfold(f):
-    return lambda *a: bool(f(*a))
+def _op(name: str, fold, doc: str | None = None) -> type:
+    """An opaque elementwise function ``name`` that folds with ``fold`` on numeric arguments."""
+    return type(name, (_Op,), {"fold": staticmethod(fold), "__doc__": doc})
 
 
-class Lt(_Op):
-    fold = staticmethod(_boolfold(lambda a, b: a < b))
+def _predicate(name: str, test) -> type:
+    return _op(name, lambda *a: bool(test(*a)))
 
 
-class Le(_Op):
-    fold = staticmethod(_boolfold(lambda a, b: a <= b))
-
-
-class Gt(_Op):
-    fold = staticmethod(_boolfold(lambda a, b: a > b))
-
-
-class Ge(_Op):
-    fold = staticmethod(_boolfold(lambda a, b: a >= b))
-
-
-class Eq(_Op):
-    fold = staticmethod(_boolfold(lambda a, b: a == b))
-
-
-class Ne(_Op):
-    fold = staticmethod(_boolfold(lambda a, b: a != b))
+Lt, Le, Gt, Ge = (_predicate(n, f) for n, f in (("Lt", operator.lt), ("Le", operator.le), ("Gt", operator.gt),
+                                                 ("Ge", operator.ge)))  # fmt: skip
+Eq, Ne = _predicate("Eq", operator.eq), _predicate("Ne", operator.ne)
 
 
 class And(_Op):
@@ -129,58 +116,13 @@ class Select(_Op):
         return None
 
 
-class Max(_Op):
-    fold = staticmethod(max)
-
-
-class Min(_Op):
-    fold = staticmethod(min)
-
-
-class Abs(_Op):
-    fold = staticmethod(abs)
-
-
-class Sign(_Op):
-    fold = staticmethod(lambda a: float(np.sign(a)))
-
-
-class Fmod(_Op):
-    """C fmod (lax.rem): the sign of the dividend."""
-
-    fold = staticmethod(math.fmod)
-
-
-class Atan2(_Op):
-    fold = staticmethod(math.atan2)
-
-
-class Acos(_Op):
-    fold = staticmethod(math.acos)
-
-
-class Asin(_Op):
-    fold = staticmethod(math.asin)
-
-
-class Atan(_Op):
-    fold = staticmethod(math.atan)
-
-
-class Floor(_Op):
-    fold = staticmethod(math.floor)
-
-
-class IsFinite(_Op):
-    fold = staticmethod(_boolfold(math.isfinite))
-
-
-class StopGradient(_Op):
-    """Identity for values (the fast path is not differentiated through stop_gradient)."""
-
-    @classmethod
-    def eval(cls, a):
-        return a
+Max, Min, Abs = _op("Max", max), _op("Min", min), _op("Abs", abs)
+Sign = _op("Sign", lambda a: float(np.sign(a)))
+Fmod = _op("Fmod", math.fmod, "C fmod (lax.rem): the sign of the dividend.")
+Atan2, Atan = _op("Atan2", math.atan2), _op("Atan", math.atan)
+Acos, Asin = _op("Acos", math.acos), _op("Asin", math.asin)
+Floor = _op("Floor", math.floor)
+IsFinite = _predicate("IsFinite", math.isfinite)
 
 
 def number(v):
@@ -546,8 +488,8 @@ RULES = {
     "reduce_min": _reduce(_min),
     "reduce_prod": _reduce(lambda a, b: a * b),
     "sort": _sort,
-    "copy": lambda x: x.copy(),
-    "copy_p": lambda x: x.copy(),
+    "copy": lambda x: x,
+    "copy_p": lambda x: x,
     "cholesky": lambda x, **_: cholesky(x),
     "triangular_solve": lambda a, b, **kw: triangular_solve(
         a, b, **{k: kw[k] for k in ("left_side", "lower", "transpose_a", "unit_diagonal")}

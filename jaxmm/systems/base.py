@@ -177,8 +177,8 @@ class System:
             tau = jnp.zeros(mech.n_tau, x.dtype)
             xdot = jnp.concatenate([G_p @ zr, zr_dot, cdot])
         elif mode == "dynamic":
-            zr_dot = rate(mech.G(q, nominal) @ zeta, cdot)
             red_c = self.reduced(q, zeta, nominal, coriolis)
+            zr_dot = rate(red_c.G @ zeta, cdot)  # G(q; nominal), from the reduction
             K = self.K_diag(gains)
             # C_K = 1/2 (dQ*/dt - C* - C*^T) vanishes identically for the Christoffel C (Property 1;
             # tests/test_models.py checks it to rounding), so adding it only costs work: it is skipped.

@@ -41,21 +41,16 @@ def derive(system, *, mode, coriolis, correction, exact_model, example) -> Close
     leaves, tree = jax.tree_util.tree_flatten((x, gains, plant, nominal, task))
     key = (system.name, mode, coriolis, correction, exact_model, tree, tuple((v.shape, v.dtype) for v in leaves))
     with _LOCK:  # sweeps trace on one thread per host device: derive once, not once per thread
-        return _derive_locked(system, key, mode, coriolis, correction, exact_model, (x, gains, plant, nominal, task))
-
-
-def _derive_locked(system, key, mode, coriolis, correction, exact_model, example):
-    x, gains, plant, nominal, task = example
-    if key not in _CACHE:
-        opts = dict(mode=mode, coriolis=coriolis, correction=correction)
-        tag = f"{system.name}_{mode}_{coriolis}{'' if correction else '_nock'}{'_exact' if exact_model else ''}"
-        if exact_model:
-            fn = lambda x, g, n, t: system.rhs(x, g, n, n, t, **opts)  # noqa: E731
-            _CACHE[key] = closed_form(fn, x, gains, nominal, task, name=tag)
-        else:
-            fn = lambda x, g, p, n, t: system.rhs(x, g, p, n, t, **opts)  # noqa: E731
-            _CACHE[key] = closed_form(fn, x, gains, plant, nominal, task, name=tag)
-    return _CACHE[key]
+        if key not in _CACHE:
+            opts = dict(mode=mode, coriolis=coriolis, correction=correction)
+            tag = f"{system.name}_{mode}_{coriolis}{'' if correction else '_nock'}{'_exact' if exact_model else ''}"
+            if exact_model:
+                fn = lambda x, g, n, t: system.rhs(x, g, n, n, t, **opts)  # noqa: E731
+                _CACHE[key] = closed_form(fn, x, gains, nominal, task, name=tag)
+            else:
+                fn = lambda x, g, p, n, t: system.rhs(x, g, p, n, t, **opts)  # noqa: E731
+                _CACHE[key] = closed_form(fn, x, gains, plant, nominal, task, name=tag)
+        return _CACHE[key]
 
 
 def default_ops():
