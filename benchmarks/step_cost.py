@@ -50,7 +50,7 @@ def child(variant, system, B, steps, dt=1e-3):
         if variant == "integrate":
             rhs = closed_loop_rhs(S, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
                                   example=(x0, g, p, p, t))  # fmt: skip
-            f = lambda x: (rhs(x, g, p, p, t)[0], None)  # noqa: E731
+            f = lambda x: (rhs.rate(x, g, p, p, t), None)  # noqa: E731
             return jax.lax.scan(lambda x, _: (I.rk4_step(f, x, dt)[0], None), x0, None, length=steps)[0]
         out = I.rollout(S, x0, g, p, p, t, dt=jnp.asarray(dt), n_save=1, save_every=steps, fast=True,
                         summary=SummaryConfig())  # fmt: skip

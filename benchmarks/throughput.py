@@ -12,7 +12,9 @@ resident memory are its own). ``--devices N`` runs that subprocess with
 ``JAXMM_HOST_DEVICES=N`` (jaxmm.host_devices: N XLA host devices, the batch
 sharded over them), so 1 = one core, 2 = both cores. ``--impls``: ``reference``
 = the autodiff right-hand side, ``fast`` = ``Simulator(fast=True)``, the
-generated closed form. Implementations and device counts of one configuration
+generated closed form on its default backend (the C kernel where a compiler
+exists), ``fast-xla`` = ``Simulator(fast="xla")``, the generated closed form as
+JAX code compiled by XLA; each row records the backend that ran. Implementations and device counts of one configuration
 run back to back. Timing: compile time = first call minus the median steady
 call (for ``fast`` the closed-form derivation, or its load from the disk cache,
 is timed separately as ``derive_s``); throughput = median of ``--repeats``
@@ -35,9 +37,10 @@ second loads both from disk.
   right-hand side; time per step-equivalent = wall / (rollouts * steps);
 - NumPy-vectorised fixed-step RK4 over the batch, generated NumPy right-hand side;
 - diffrax ``diffeqsolve`` (``RK4()``, constant step dt, ``SaveAt(t1=True)``),
-  vmapped over the batch, jitted, on the project's closed-form (fast) right-hand
-  side and on the reference right-hand side, on 1 and 2 host devices (batch
-  sharded as Simulator shards it).
+  vmapped over the batch, jitted, on the project's closed-form right-hand side
+  (xdot only: ``rate``; ``fast`` = the C kernel, ``fast-xla`` = XLA) and on the
+  reference right-hand side, on 1 and 2 host devices (batch split with
+  shard_map, as Simulator splits it).
 
 It also reports float32 against float64 end-state differences for the same
 rollouts (max over the batch and the state), fast against reference and 1
@@ -97,11 +100,12 @@ def bench_one(system_name, mode, B, dtype, steps, repeats, impl, save, dt=1e-3, 
     import jaxmm
 
     load0 = os.getloadavg()
-    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype, fast=impl == "fast")
+    fast = {"reference": False, "fast": True, "fast-xla": "xla", "fast-c": "c"}[impl]
+    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype, fast=fast)
     S = sim.system
     x0 = _batch_x0(S, B, dtype) if B > 1 else np.asarray(S.paper_state(), dtype)
     derive_s = 0.0
-    if impl == "fast":
+    if fast:
         from jaxmm.systems.closed_form import derive
 
         t = sim.templates()
@@ -123,7 +127,8 @@ def bench_one(system_name, mode, B, dtype, steps, repeats, impl, save, dt=1e-3, 
     np.save(save, np.asarray(r.state[..., -1, :], np.float64))
     med = statistics.median(times)
     us = med / (B * sim.n_steps) * 1e6
-    return dict(kind="jaxmm", system=system_name, mode=mode, batch=B, dtype=dtype, impl=impl, steps=sim.n_steps,
+    return dict(kind="jaxmm", system=system_name, mode=mode, batch=B, dtype=dtype, impl=impl, backend=sim.fast,
+                steps=sim.n_steps,
                 compile_s=first - med, derive_s=derive_s, median_s=med, times_s=times, us_per_rollout_step=us,
                 rollout_steps_per_s=1e6 / us, peak_rss_mb=_rss_mb(), n_traces=sim.n_traces,
                 load_before=load0, load_after=os.getloadavg(), jax_cache=bool(jax_cache), save=save,
@@ -245,12 +250,12 @@ def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
     sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
     S = sim.system
     x0 = _start_states(S, B, g, p, task, mode)
-    if rhs == "fast":
+    if rhs.startswith("fast"):
         f = closed_loop_rhs(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                            example=(x0[0], g, p, p, task))  # fmt: skip
+                            example=(x0[0], g, p, p, task), backend="xla" if rhs == "fast-xla" else "auto").rate
     else:
-        f = lambda x, g, p, n, t: S.rhs(x, g, p, n, t, mode=mode)  # noqa: E731
-    term = diffrax.ODETerm(lambda t, y, args: f(y, g, p, p, task)[0])
+        f = lambda x, g, p, n, t: S.rhs(x, g, p, n, t, mode=mode)[0]  # noqa: E731
+    term = diffrax.ODETerm(lambda t, y, args: f(y, g, p, p, task))
     solver = diffrax.RK4() if hasattr(diffrax, "RK4") else _diffrax_rk4()
 
     def one(x):
@@ -258,8 +263,10 @@ def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
                                   stepsize_controller=diffrax.ConstantStepSize(), max_steps=steps + 1)  # fmt: skip
         return sol.ys[-1]
 
-    fn = jax.jit(jax.vmap(one))
     sh = batch_sharding(B)
+    # split explicitly, as Simulator does (XLA cannot partition the C kernel's custom call)
+    fn = jax.jit(jax.vmap(one) if sh is None else jax.shard_map(jax.vmap(one), mesh=sh.mesh, in_specs=sh.spec,
+                                                                 out_specs=sh.spec, check_vma=False))  # fmt: skip
     put = (lambda a: jax.device_put(a, sh)) if sh is not None else (lambda a: a)  # noqa: E731
     t0 = time.perf_counter()
     fn(put(x0)).block_until_ready()
@@ -370,7 +377,8 @@ def main():
                                 print(f"| {sysname} | {mode} | {B} | {dtype} | {impl} | {dev} | error: {r['error']} |",
                                       flush=True)  # fmt: skip
                                 continue
-                            print(f"| {sysname} | {mode} | {B} | {dtype} | {impl} | {r['n_devices']} | "
+                            print(f"| {sysname} | {mode} | {B} | {dtype} | {impl} ({r['backend'] or 'autodiff'}) | "
+                                  f"{r['n_devices']} | "
                                   f"{r['us_per_rollout_step']:.3g} | {r['rollout_steps_per_s']:.3g} | "
                                   f"{r['compile_s']:.1f} | {r['derive_s']:.1f} | {r['peak_rss_mb']:.0f} | "
                                   f"{r['platform']} {r['device_kind']} | {_load(r)} |", flush=True)  # fmt: skip
@@ -410,7 +418,7 @@ def main():
             print(f"- float32 vs float64: {s} {m} batch {B} {impl} devices {dev}, {a.steps} steps: {d:.3g}")
             rows.append(dict(kind="diff", what="float32-float64", system=s, mode=m, batch=B, impl=impl, devices=dev,
                              max_abs=d, steps=a.steps))  # fmt: skip
-        if impl == "fast" and (s, m, dt_, B, "reference", dev) in ends:
+        if impl.startswith("fast") and (s, m, dt_, B, "reference", dev) in ends:
             d = float(np.max(np.abs(e - ends[(s, m, dt_, B, "reference", dev)])))
             print(f"- fast vs reference: {s} {m} batch {B} {dt_} devices {dev}: {d:.3g}")
             rows.append(dict(kind="diff", what="fast-reference", system=s, mode=m, batch=B, dtype=dt_, devices=dev,
@@ -433,7 +441,7 @@ def main():
                         ("scipy", None, dict(rhs="jax", n_rollouts=a.scipy_rollouts))]  # fmt: skip
                 jobs += [("numpy_rk4", None, dict(B=B, repeats=a.repeats)) for B in bb]
                 jobs += [("diffrax", dev, dict(B=B, repeats=a.repeats, rhs=rhs))
-                         for B in bb for rhs in ("fast", "reference") for dev in devices]  # fmt: skip
+                         for B in bb for rhs in ("fast", "fast-xla", "reference") for dev in devices]  # fmt: skip
                 for kind, dev, kw in jobs:
                     r = _run_child(kind, devices=dev if dev is not None else 1, system_name=sysname, mode=mode,
                                    steps=a.steps, **kw)  # fmt: skip

@@ -283,7 +283,7 @@ def cmd_simulate(args, argv) -> int:
         "scenario": args.scenario,
         "overrides": list(args.set),
         "coriolis": args.coriolis,
-        "fast": args.fast,
+        "fast": sim.fast,  # the backend that ran ("c" or "xla"), or false: the autodiff reference
         "t_final": sim.t_final,
         "dt_requested": args.dt,
         "dt_used": res.dt,
@@ -365,7 +365,8 @@ def _add_simulate(sub):
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value; repeatable"
     )
     p.add_argument("--fast", action="store_true",
-                   help="use the generated closed-form right-hand side (same results to 1e-10; slower to compile)")
+                   help="use the generated closed-form right-hand side (same results to 1e-10; the C kernel where a "
+                        "compiler exists, else XLA; $JAXMM_FAST_BACKEND=c|xla pins one)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (created if needed)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages on stderr")
     p.set_defaults(func=cmd_simulate)  # fmt: skip

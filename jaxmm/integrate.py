@@ -16,12 +16,17 @@ from . import summaries as _summ
 from .summaries import SummaryConfig
 
 
-def rk4_step(f, x, dt):
-    """One classical RK4 step of xdot = f(x)[0]; also returns f(x)[1] at the step's start."""
+def rk4_step(f, x, dt, rate=None):
+    """One classical RK4 step of xdot = f(x)[0]; also returns f(x)[1] at the step's start.
+
+    ``rate(x)``, if given, must equal ``f(x)[0]``: stages 2-4 call it instead of f (a kernel that
+    computes xdot alone; under XLA unused outputs are dropped anyway).
+    """
+    rate = rate or (lambda y: f(y)[0])
     k1, info = f(x)
-    k2, _ = f(x + 0.5 * dt * k1)
-    k3, _ = f(x + 0.5 * dt * k2)
-    k4, _ = f(x + dt * k3)
+    k2 = rate(x + 0.5 * dt * k1)
+    k3 = rate(x + 0.5 * dt * k2)
+    k4 = rate(x + dt * k3)
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), info
 
 
@@ -37,8 +42,9 @@ def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, 
     item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the decimated trajectory is kept:
     memory does not grow with ``save_every``. In kinematic mode the velocity
     slots are first set to zeta_r(x0). ``fast`` evaluates the right-hand side
-    through its generated closed form (:mod:`jaxmm.systems.closed_form`); an
-    exact model is passed as ``plant is nominal``.
+    through its generated closed form (:mod:`jaxmm.systems.closed_form`;
+    True picks the backend, or name it: "c" or "xla"); an exact model is
+    passed as ``plant is nominal``.
     """
     cfg = summary or SummaryConfig()
     n_steps = n_save * save_every
@@ -46,9 +52,11 @@ def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, 
     if fast:
         from .systems.closed_form import closed_loop_rhs
 
-        rhs = closed_loop_rhs(system, **opts, exact_model=plant is nominal, example=(x0, gains, plant, nominal, task))
+        rhs = closed_loop_rhs(system, **opts, exact_model=plant is nominal, example=(x0, gains, plant, nominal, task),
+                              backend="auto" if fast is True else fast)  # fmt: skip
+        rate = lambda y: rhs.rate(y, gains, plant, nominal, task)  # noqa: E731
     else:
-        rhs = functools.partial(system.rhs, **opts)
+        rhs, rate = functools.partial(system.rhs, **opts), None
 
     def f(x):
         return rhs(x, gains, plant, nominal, task)
@@ -59,7 +67,7 @@ def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, 
 
     def step(carry, j):
         x, acc, k, tau_saved = carry
-        x_new, info = rk4_step(f, x, dt)
+        x_new, info = rk4_step(f, x, dt, rate)
         # The saved torque is the one applied at the block's first state (RK4 stage 1);
         # selecting it here keeps a single RK4 copy in the compiled loop body.
         tau_saved = jnp.where(j == 0, info.tau, tau_saved)

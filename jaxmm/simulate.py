@@ -30,6 +30,7 @@ from .integrate import rollout
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
 from .summaries import RK4_STABILITY_BOUND, SummaryConfig
 from .systems import MODES, System, get_system
+from .systems.closed_form import resolve_backend
 
 _ARGS = ("x0", "gains", "plant", "nominal", "task")
 
@@ -131,10 +132,12 @@ class Simulator:
       dtype: "float64" (default; needs ``jax.config.update("jax_enable_x64", True)``)
         or "float32".
       fast: evaluate the closed loop through its generated closed form
-        (:mod:`jaxmm.systems.closed_form`; same function, 3-13x faster per
-        step in BENCHMARKS.md, agreement with the autodiff path tested to
-        1e-10; its first trace derives it, about 10 s, then it is cached on
-        disk; XLA compiles it in 6-38 s against 4-14 s).
+        (:mod:`jaxmm.systems.closed_form`; same function, agreement with the
+        autodiff path tested to 1e-10; its first use derives it, about 10 s,
+        then it is cached on disk). True or "auto": the compiled C kernel
+        (:mod:`jaxmm.codegen.c`) on CPU in float64 with a C compiler, else
+        the generated XLA code ("xla"); ``$JAXMM_FAST_BACKEND`` can pin
+        either. ``self.fast`` says which one runs (False: the reference).
       shard: split batches over the CPU host devices (:mod:`jaxmm.host_devices`)
         when the batch divides evenly. Results agree with one device to
         rounding (1e-16 to 1e-15), not always bit for bit.
@@ -158,16 +161,22 @@ class Simulator:
                 "before using jaxmm (or pass dtype='float32')"
             )
         self.mode, self.coriolis, self.correction = mode, coriolis, bool(correction)
-        self.fast, self.shard = bool(fast), bool(shard)
+        self.shard = bool(shard)
         self.dtype = jnp.dtype(dtype)
+        if fast not in (False, True, "auto", "c", "xla"):
+            raise InputError(f"fast must be True, False, 'auto', 'c' or 'xla', got {fast!r}")
+        try:
+            self.fast = resolve_backend(fast, self.dtype) if fast else False
+        except ValueError as e:
+            raise InputError(str(e)) from None
         self.t_final = float(t_final) if isinstance(t_final, (int, float)) else t_final
         self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt, save_dt)
         self.n_save = self.n_steps // self.save_every
         self._opts = dict(mode=mode, coriolis=coriolis, correction=self.correction,
                           singular_tol=float(singular_tol), frenet_tol=float(frenet_tol),
-                          summary=summary if summary is not None else SummaryConfig(), fast=bool(fast))  # fmt: skip
+                          summary=summary if summary is not None else SummaryConfig(), fast=self.fast)  # fmt: skip
         self.n_traces = 0  # incremented each time the rollout is traced (compiled)
-        self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model"))
+        self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model", "mesh"))
         self._signals_jitted = jax.jit(self._signals_batched, static_argnames="axes")
         self._stiffness_jitted = jax.jit(self._stiffness_batched, static_argnames="in_axes")
 
@@ -217,33 +226,37 @@ class Simulator:
         return rollout(self.system, x0, gains, plant, nominal, task, dt=jnp.asarray(self.dt, self.dtype),
                        n_save=self.n_save, save_every=self.save_every, **self._opts)  # fmt: skip
 
-    def _batched(self, x0, gains, plant, nominal, task, in_axes, exact_model):
+    def _batched(self, x0, gains, plant, nominal, task, in_axes, exact_model, mesh=None):
         self.n_traces += 1
         single = self._single
         if exact_model:  # pass one pytree as both, so the plant's reduction is reused (systems.base)
             single = lambda x0, g, p, _n, tk: self._single(x0, g, p, p, tk)  # noqa: E731
         fn = single if all(a is None for a in in_axes) else jax.vmap(single, in_axes=in_axes)
+        if mesh is not None:
+            # Each host device runs the rollouts of its slice of the batch. Explicit (shard_map), not left
+            # to XLA's partitioner: that cannot split the C kernel's custom call and would run the whole
+            # batch on every device.
+            spec = jax.sharding.PartitionSpec(*mesh.axis_names)
+            in_specs = tuple(spec if a == 0 else jax.sharding.PartitionSpec() for a in in_axes)
+            fn = jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False)
         return fn(x0, gains, plant, nominal, task)
 
     def run(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> Result:
         """Run the rollout(s); omitted arguments take the paper scenario's values."""
         args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
         exact = _same_values(args["plant"], args["nominal"])
-        xs, taus, diag, metrics = self._jitted(**self._shard(args, in_axes, size), in_axes=in_axes, exact_model=exact)
+        sharding = batch_sharding(size) if self.shard else None
+        if sharding is not None:
+            args = {name: (jax.device_put(v, sharding) if ax == 0 else v)
+                    for (name, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
+        xs, taus, diag, metrics = self._jitted(**args, in_axes=in_axes, exact_model=exact,
+                                               mesh=None if sharding is None else sharding.mesh)  # fmt: skip
         t = np.arange(self.n_save + 1) * self.save_every * self.dt
         return Result(
             system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
             diagnostics=jax.tree_util.tree_map(np.asarray, diag),
             summary={k: np.asarray(v) for k, v in metrics.items()}, inputs=args, batch_size=size, dt=self.dt,
         )  # fmt: skip
-
-    def _shard(self, args, in_axes, size):
-        """Batched arguments split over the host devices (jaxmm.host_devices); others as they are."""
-        sharding = batch_sharding(size) if self.shard else None
-        if sharding is None:
-            return args
-        return {name: (jax.device_put(v, sharding) if ax == 0 else v)
-                for (name, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
 
     def stiffness(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> np.ndarray:
         """The closed loop's stiffness estimate (StepInfo.stiffness, 1/s) at the rollouts' initial states.

@@ -15,9 +15,14 @@ import pytest
 
 import jaxmm
 from jaxmm import codegen
+from jaxmm.codegen import c as C
 from jaxmm.codegen import namespaces
 from jaxmm.codegen import symbolic as S
 from jaxmm.systems import closed_form as cfm
+
+HAVE_C = C.probe() is None
+needs_c = pytest.mark.skipif(not HAVE_C, reason=f"no working C compiler: {C.probe()}")
+BACKENDS = ["xla", pytest.param("c", marks=needs_c)]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -49,51 +54,59 @@ def _random_inputs(system, n, seed):
 CONFIGS = [("nhnh", "dynamic"), ("nhnh", "kinematic"), ("nhh", "dynamic"), ("nhh", "kinematic")]
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name,mode", CONFIGS)
-def test_rhs_matches_reference_at_random_states(name, mode):
+def test_rhs_matches_reference_at_random_states(name, mode, backend):
     S_ = jaxmm.get_system(name)
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
     g = dataclasses.replace(g, k2=0.7, K1=13.0)  # not the paper's numbers: no special values
-    # FAST_JAX (jaxmm.fastmath's sin/cos/atan2), the namespace used on CPU; the plain-jnp and NumPy
-    # namespaces run the same source (test_numpy_namespace..., test_closed_form_of_small_functions...).
+    # xla runs on FAST_JAX (jaxmm.fastmath's sin/cos/atan2), the namespace used on CPU; the plain-jnp and
+    # NumPy namespaces run the same source (test_numpy_namespace..., test_closed_form_of_small_functions...).
     fast = cfm.closed_loop_rhs(S_, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                               example=(S_.paper_state(), g, p, p, task), ops=namespaces.FAST_JAX)  # fmt: skip
-    xs = _random_inputs(S_, 64, seed=sum(map(ord, name + mode)))
+                               example=(S_.paper_state(), g, p, p, task), backend=backend)  # fmt: skip
+    xs = _random_inputs(S_, 61, seed=sum(map(ord, name + mode)))  # 61: not a whole number of C blocks
     ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task, mode=mode))(xs)
     got = jax.vmap(lambda x: fast(x, g, p, p, task))(xs)
     errs = jax.tree_util.tree_map(_rel, ref, got)
     assert max(jax.tree_util.tree_leaves(errs)) < 1e-10, errs
+    # the xdot-only variant (RK4's stages 2-4; with C a kernel of its own, whose FMA contractions may differ)
+    assert _rel(jax.vmap(lambda x: fast.rate(x, g, p, p, task))(xs), got[0]) < 1e-13
 
 
-def test_rhs_matches_reference_under_model_mismatch():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rhs_matches_reference_under_model_mismatch(backend):
     """Plant and controller with different parameters: the closed form keeps both pytrees apart."""
     S_ = jaxmm.NHNH
     g, task = S_.paper_gains(), S_.paper_task()
     nominal = S_.Params()
     plant = dataclasses.replace(nominal, m_p=13.0, I_w=0.08, a2=0.12)
     fast = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=False,
-                               example=(S_.paper_state(), g, plant, nominal, task))  # fmt: skip
+                               example=(S_.paper_state(), g, plant, nominal, task), backend=backend)  # fmt: skip
     xs = _random_inputs(S_, 32, seed=3)
     ref = jax.vmap(lambda x: S_.rhs(x, g, plant, nominal, task))(xs)
     got = jax.vmap(lambda x: fast(x, g, plant, nominal, task))(xs)
     assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(_rel, ref, got))) < 1e-10
     # ... and it does read the plant: the exact-model closed form gives a different answer here
     exact = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
-                                example=(S_.paper_state(), g, nominal, nominal, task))  # fmt: skip
+                                example=(S_.paper_state(), g, nominal, nominal, task), backend=backend)  # fmt: skip
     wrong = jax.vmap(lambda x: exact(x, g, plant, nominal, task))(xs)
     assert _rel(ref[0], wrong[0]) > 1e-3
 
 
-# Each case compiles both paths (the closed form ~30 s): the most involved loop runs by default, the rest with -m slow.
+# Each case compiles the reference (and XLA's closed form, ~30 s): the most involved loop on the default backend
+# runs by default, the rest with -m slow.
 @pytest.mark.parametrize(
-    "name,mode", [CONFIGS[0], *(pytest.param(*c, marks=pytest.mark.slow) for c in CONFIGS[1:])]
-)
-def test_rollout_matches_reference_over_1000_steps(name, mode):
+    "name,mode,backend",
+    [(*CONFIGS[0], "auto"), *(pytest.param(*c, "auto", marks=pytest.mark.slow) for c in CONFIGS[1:]),
+     *(pytest.param(*c, "xla", marks=pytest.mark.slow) for c in CONFIGS[:1])],
+)  # fmt: skip
+def test_rollout_matches_reference_over_1000_steps(name, mode, backend):
     S_ = jaxmm.get_system(name)
     x0 = np.asarray(S_.paper_state()) + np.random.default_rng(7).normal(0, 0.05, (2, S_.n_x))
     kw = dict(t_final=1.0, dt=1e-3, mode=mode, save_dt=0.1)
     ref = jaxmm.Simulator(name, **kw).run(x0=x0)
-    fast = jaxmm.Simulator(name, fast=True, **kw).run(x0=x0)
+    fast = jaxmm.Simulator(name, fast=backend, **kw).run(x0=x0)
+    assert fast.system is S_ and jaxmm.Simulator(name, fast=backend, **kw).fast in ("c", "xla")
     assert ref.state.shape == fast.state.shape == (2, 11, S_.n_x)
     assert _rel(ref.state, fast.state) < 1e-10
     assert _rel(ref.tau, fast.tau) < 1e-10
@@ -193,3 +206,83 @@ def test_disk_cache_is_used_and_keyed_on_the_function(tmp_path, monkeypatch):
     assert f2.source == f1.source and len(list((tmp_path / "closed_form").glob("c_*.py"))) == 1
     codegen.closed_form(lambda x: jnp.sin(x) * 3.0, jnp.array(0.3), name="c")  # another function: another file
     assert len(list((tmp_path / "closed_form").glob("c_*.py"))) == 2
+
+
+# --- the C kernels (jaxmm.codegen.c) ------------------------------------------------------------------------
+
+
+def _nhnh_dynamic():
+    S_ = jaxmm.NHNH
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    cf = cfm.derive(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
+                    example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+    return S_, cf, g, p, task
+
+
+@needs_c
+def test_c_kernel_batch_layouts_equal_one_rollout_at_a_time():
+    """Batched == a loop of single calls, bit for bit: no batch axis, one, two (vmap of vmap, an argument
+    batched on the outer axis only), and batches that do not fill the last block (1, 5)."""
+    S_, cf, g, p, task = _nhnh_dynamic()
+    xs = _random_inputs(S_, 6, seed=11)
+    single = [cf.ffi(x, g, p, task) for x in xs]
+    for n in (1, 5, 6):
+        batched = jax.jit(jax.vmap(lambda x: cf.ffi(x, g, p, task)))(xs[:n])
+        for i in range(n):
+            for a, b in zip(jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(single[i]), strict=True):
+                np.testing.assert_array_equal(a[i], b)
+    # two batch axes: states (2, 3), the gains batched over the outer axis only
+    gs = jaxmm.stack([g, dataclasses.replace(g, K2=40.0)])
+    two = jax.vmap(lambda gg, x3: jax.vmap(lambda x: cf.ffi(x, gg, p, task))(x3))(gs, xs.reshape(2, 3, -1))
+    for i in range(2):
+        gi = jax.tree_util.tree_map(lambda a, i=i: a[i], gs)
+        for j in range(3):
+            want = cf.ffi(xs[3 * i + j], gi, p, task)
+            np.testing.assert_array_equal(two[0][i, j], want[0])
+            np.testing.assert_array_equal(two[1].tau[i, j], want[1].tau)
+
+
+@needs_c
+def test_c_kernel_derivatives_are_those_of_the_closed_form():
+    S_, cf, g, p, task = _nhnh_dynamic()
+    x = _random_inputs(S_, 1, seed=2)[0]
+    jx = lambda x: cf(x, g, p, task, ops=namespaces.FAST_JAX)[0]  # noqa: E731
+    jc = lambda x: cf.ffi(x, g, p, task, first=True)  # noqa: E731
+    np.testing.assert_allclose(jax.jacfwd(jc)(x), jax.jacfwd(jx)(x), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jax.grad(lambda x: jc(x).sum())(x), jax.grad(lambda x: jx(x).sum())(x),
+                               rtol=1e-12, atol=1e-12)  # fmt: skip
+
+
+@needs_c
+def test_c_kernel_rejects_wrong_buffers():
+    """The handler checks what XLA hands it (a call built by hand with a wrong shape)."""
+    S_, cf, g, p, task = _nhnh_dynamic()
+    target = cf.c_targets()["first"]
+    leaves = [jnp.asarray(v, jnp.float64) for v in jax.tree_util.tree_leaves((S_.paper_state(), g, p, task))]
+    leaves[0] = jnp.zeros(10)  # a state of the wrong length
+    call = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct((S_.n_x,), jnp.float64))
+    with pytest.raises(Exception, match="traced shape"):
+        jax.block_until_ready(call(*leaves))
+
+
+def test_backend_choice_and_a_missing_compiler(monkeypatch):
+    """No working compiler: auto warns once and runs XLA; "c" is refused with the reason; bad names are named."""
+    monkeypatch.setenv("JAXMM_FAST_BACKEND", "fastest")
+    with pytest.raises(ValueError, match="JAXMM_FAST_BACKEND"):
+        cfm.resolve_backend(True, jnp.float64)
+    monkeypatch.setenv("JAXMM_FAST_BACKEND", "xla")
+    assert cfm.resolve_backend(True, jnp.float64) == "xla"
+    monkeypatch.delenv("JAXMM_FAST_BACKEND")
+    assert cfm.resolve_backend("auto", jnp.float32) == "xla"  # float64 only, silently
+    with pytest.raises(ValueError, match="float64 only"):
+        cfm.resolve_backend("c", jnp.float32)
+    with pytest.raises(jaxmm.InputError, match="fast must be"):
+        jaxmm.Simulator("nhh", t_final=0.1, dt=0.01, fast="gpu")
+    monkeypatch.setattr(C, "_PROBE", [])
+    monkeypatch.setenv("JAXMM_CC", "false")  # a "compiler" that always fails
+    monkeypatch.setattr(cfm, "_WARNED", set())
+    with pytest.warns(UserWarning, match="instead of the C kernel"):
+        assert cfm.resolve_backend(True, jnp.float64) == "xla"
+    with pytest.raises(ValueError, match="failed"):
+        cfm.resolve_backend("c", jnp.float64)
+    monkeypatch.setattr(C, "_PROBE", [])  # the next test probes the real compiler again

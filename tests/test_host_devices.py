@@ -53,6 +53,18 @@ def test_sharded_batch_matches_one_device():
     assert host_devices.batch_sharding(2 * n + 1) is None  # uneven: one device runs it
 
 
+@pytest.mark.skipif(len(jax.devices()) < 2, reason="needs two host devices (a multi-core machine)")
+def test_sharded_fast_path_matches_one_device():
+    """The fast path splits the batch explicitly (shard_map: XLA cannot partition the C kernel's custom call)."""
+    n = len(jax.devices())
+    x0 = np.asarray(jaxmm.NHNH.paper_state()) + np.random.default_rng(1).normal(0, 0.05, (4 * n, 11))
+    kw = dict(t_final=0.2, dt=1e-3, save_dt=0.1, fast=True)
+    one = jaxmm.Simulator("nhnh", shard=False, **kw).run(x0=x0)
+    split = jaxmm.Simulator("nhnh", **kw).run(x0=x0)
+    np.testing.assert_allclose(split.state, one.state, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(split.summary["peak_tau"], one.summary["peak_tau"], rtol=1e-13, atol=1e-13)
+
+
 SPEC = """
 [sweep]
 system = "nhnh"

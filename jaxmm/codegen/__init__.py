@@ -2,17 +2,20 @@
 
 :func:`closed_form` traces a function of one instance (its arguments are
 pytrees of small arrays), evaluates the jaxpr symbolically
-(:mod:`jaxmm.codegen.symbolic`), eliminates common subexpressions with
-``sympy.cse`` and emits one Python function of scalars
-(:mod:`jaxmm.codegen.emit`). The result has the traced function's signature
+(:mod:`jaxmm.codegen.symbolic`), shares common subexpressions
+(:func:`jaxmm.codegen.emit.schedule`) and emits one Python function of
+scalars (:mod:`jaxmm.codegen.emit`) and, for float64 functions, the same
+expressions as C kernels that XLA calls (:mod:`jaxmm.codegen.c`,
+:meth:`ClosedForm.ffi`). The result has the traced function's signature
 and output pytree. It is derived from the very function the autodiff path
 runs, so a model or controller is written once; the closed form is only a
 faster way to evaluate it, and tests compare the two.
 
-Generated sources are cached on disk (``$JAXMM_CACHE_DIR``, default
-``~/.cache/jaxmm``) under a hash of the jaxpr, so a given model, controller
-and configuration is derived once per machine; the source stays readable
-there for whoever wants to see what is computed.
+Generated sources (``.py``, ``.c``) and compiled kernels (``.so``) are
+cached on disk (``$JAXMM_CACHE_DIR``, default ``~/.cache/jaxmm``) under a
+hash of the jaxpr, so a given model, controller and configuration is derived
+once per machine; the sources stay readable there for whoever wants to see
+what is computed.
 """
 
 from __future__ import annotations
@@ -27,12 +30,13 @@ import jax
 import numpy as np
 
 from . import namespaces
+from .c import C_VERSION
 from .symbolic import Unsupported
 
 __all__ = ["ClosedForm", "closed_form", "Unsupported", "namespaces"]
 
 # Bump when the emitted code would change for the same jaxpr (invalidates the disk cache).
-CODEGEN_VERSION = 4
+CODEGEN_VERSION = 5
 
 
 def cache_dir() -> Path:
@@ -58,6 +62,7 @@ class ClosedForm:
     out_shapes: tuple
     out_dtypes: tuple
     func: object = dataclasses.field(repr=False)
+    c_source: str | None = dataclasses.field(default=None, repr=False)
 
     def __call__(self, *args, ops=None):
         ops = ops or namespaces.JAX
@@ -83,6 +88,54 @@ class ClosedForm:
             res.append(arr.reshape((*batch, *shape)).astype(dtype))
         return jax.tree_util.tree_unflatten(self.out_tree, res)
 
+    # --- the compiled C kernel (jaxmm.codegen.c) -------------------------------------------------------------
+    @property
+    def has_c(self) -> bool:
+        """Whether a C kernel exists: every input and output is float64 (no C compiler is needed to know)."""
+        return self.c_source is not None
+
+    def c_targets(self) -> dict:
+        """Build (or load) the kernel library and register its FFI targets: {"all": name, "first": name}.
+
+        Raises :class:`jaxmm.codegen.c.BuildError` without a working C compiler.
+        """
+        from . import c
+
+        if not self.has_c:
+            raise c.BuildError(f"{self.name}: no C kernel (an input or output is not float64)")
+        lib = c.build(self.c_source, self.name, cache_dir())
+        return {v: c.register(lib, f"{self.name}_{v}_ffi") for v in ("all", "first")}
+
+    def ffi(self, *args, first: bool = False):
+        """Evaluate through the C kernel (float64 arguments, any leading batch dims under ``vmap``).
+
+        Returns the output pytree, or with ``first`` only the first output leaf (its own kernel, so
+        nothing else is computed). Differentiable: the JVP is that of the Python closed form on
+        :data:`namespaces.FAST_JAX` (same function; C and JAX agree to rounding).
+        """
+        import jax.numpy as jnp
+
+        targets = self.c_targets()
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        if tree != self.in_tree:
+            raise ValueError(f"{self.name}: argument structure {tree} differs from the traced {self.in_tree}")
+        shapes = self.out_shapes[:1] if first else self.out_shapes
+        out_types = [jax.ShapeDtypeStruct(s, jnp.float64) for s in shapes]
+        # expand_dims: an unbatched argument gets a size-1 batch axis, which the kernel reads with stride 0
+        call = jax.ffi.ffi_call(targets["first" if first else "all"], out_types, vmap_method="expand_dims")
+
+        def jax_leaves(*ls):
+            out = jax.tree_util.tree_leaves(self(*jax.tree_util.tree_unflatten(tree, ls), ops=namespaces.FAST_JAX))
+            return tuple(out[:1] if first else out)
+
+        @jax.custom_jvp
+        def f(*ls):
+            return tuple(call(*ls))
+
+        f.defjvp(lambda primals, tangents: jax.jvp(jax_leaves, primals, tangents))
+        outs = f(*[jnp.asarray(leaf, jnp.float64) for leaf in leaves])
+        return outs[0] if first else jax.tree_util.tree_unflatten(self.out_tree, list(outs))
+
 
 def _arg_names(args) -> list[str]:
     names = []
@@ -107,6 +160,13 @@ def closed_form(fn, *example_args, name: str = "f", use_cache: bool = True) -> C
     do not matter). Raises :class:`Unsupported` if the jaxpr uses a primitive
     without a closed-form rule.
     """
+    # Traced outside any mesh (closed_form may be called while tracing under shard_map): the shapes alone
+    # define the function, and a mesh would put sharding annotations into the jaxpr and its cache key.
+    with jax.sharding.use_abstract_mesh(jax.sharding.AbstractMesh((), ())):
+        return _closed_form(fn, example_args, name, use_cache)
+
+
+def _closed_form(fn, example_args, name, use_cache):
     import sympy as sp
 
     from . import emit, symbolic
@@ -116,12 +176,18 @@ def closed_form(fn, *example_args, name: str = "f", use_cache: bool = True) -> C
     out_leaves, out_tree = jax.tree_util.tree_flatten(out_shape)
     leaves, in_tree = jax.tree_util.tree_flatten(example_args)
     in_shapes = tuple(tuple(np.shape(x)) for x in leaves)
-    key = hashlib.sha256(
-        f"{CODEGEN_VERSION}\n{name}\n{closed}\n{[np.asarray(c).tobytes().hex() for c in closed.consts]}".encode()
-    ).hexdigest()[:20]
+    # Keyed by the jaxpr traced with every inner jit inlined: how a jaxpr (or its lowering) names and shares
+    # sub-jaxprs depends on what the process traced before (measured: running on two host devices changed it).
+    with jax.disable_jit():
+        flat_jaxpr = jax.make_jaxpr(fn)(*example_args)
+    consts = [np.asarray(c).tobytes().hex() for c in flat_jaxpr.consts]
+    key = hashlib.sha256(f"{CODEGEN_VERSION}.{C_VERSION}\n{name}\n{flat_jaxpr}\n{consts}".encode()).hexdigest()[:20]
     path = cache_dir() / f"{name}_{key}.py"
     arg_names = _arg_names(example_args)
-    source = path.read_text() if use_cache and path.exists() else None
+    c_path = path.with_suffix(".c")
+    c_ok = all(jax.numpy.result_type(v) == np.float64 for v in [*leaves, *out_leaves])
+    source = path.read_text() if use_cache and path.exists() and (c_path.exists() or not c_ok) else None
+    c_source = c_path.read_text() if source is not None and c_ok else None
     if source is None:
         syms = [sp.Symbol(n) for n in arg_names]
         args, k = [], 0
@@ -129,17 +195,32 @@ def closed_form(fn, *example_args, name: str = "f", use_cache: bool = True) -> C
             size = int(np.prod(shape))
             args.append(np.array(syms[k : k + size], dtype=object).reshape(shape))
             k += size
+        # SymPy's global cache, part evicted by an earlier derivation in this process, makes it compare new
+        # subexpressions with equal cached ones node by node, which is exponential on these DAGs (seen: a
+        # second derivation in the test suite ran for minutes). Each derivation starts from an empty cache.
+        sp.core.cache.clear_cache()
         outs = symbolic.evaluate(closed, *args)
         flat = [e for o in outs for e in np.asarray(o, dtype=object).reshape(-1)]
         body, n_temps = emit.function_source(name, arg_names, syms, flat, doc=f"Generated by jaxmm.codegen; key {key}.")
         source = f"# Generated by jaxmm.codegen (version {CODEGEN_VERSION}) from a traced jaxpr; do not edit.\n"
         source += f"# temporaries: {n_temps}\n\n" + body
+        if c_ok:
+            from . import c
+
+            n_first = int(np.prod(out_leaves[0].shape)) if out_leaves else 0
+            out_shapes = [tuple(o.shape) for o in out_leaves]
+            c_source = "".join(
+                c.kernel_source(f"{name}_{v}", syms, arg_names, outs_v, in_shapes, shapes_v)
+                for v, outs_v, shapes_v in (("all", flat, out_shapes), ("first", flat[:n_first], out_shapes[:1]))
+            )  # fmt: skip
         if use_cache:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".tmp{os.getpid()}")
-                tmp.write_text(source)
-                os.replace(tmp, path)  # atomic: concurrent processes never read half a file
+                for p, text in ((c_path, c_source), (path, source)):  # the .py last: it marks a complete entry
+                    if text is not None:
+                        tmp = p.with_suffix(f".tmp{os.getpid()}")
+                        tmp.write_text(text)
+                        os.replace(tmp, p)  # atomic: concurrent processes never read half a file
             except OSError:
                 pass  # a read-only home: derive again next time
     n_temps = int(re.search(r"# temporaries: (\d+)", source).group(1))
@@ -147,4 +228,4 @@ def closed_form(fn, *example_args, name: str = "f", use_cache: bool = True) -> C
     exec(compile(source, str(path), "exec"), scope)  # noqa: S102 - our own generated source
     return ClosedForm(name=name, source=source, n_temporaries=n_temps, in_tree=in_tree, in_shapes=in_shapes,
                       out_tree=out_tree, out_shapes=tuple(tuple(o.shape) for o in out_leaves),
-                      out_dtypes=tuple(o.dtype for o in out_leaves), func=scope[name])  # fmt: skip
+                      out_dtypes=tuple(o.dtype for o in out_leaves), func=scope[name], c_source=c_source)  # fmt: skip

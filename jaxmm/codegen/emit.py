@@ -118,22 +118,17 @@ def _use_counts(outputs) -> dict:
     return counts
 
 
-def function_source(name: str, arg_names: list[str], arg_syms: list, outputs: list, doc: str = "") -> tuple[str, int]:
-    """(Python source of ``def name(_m, *args)``, number of temporaries).
+def schedule(outputs, pr):
+    """Yield ``(name, text, expression)`` for each temporary, children before parents, and register it in ``pr.names``.
 
     Common subexpressions are found on SymPy's hash-consed expression DAG:
-    every compound node referenced more than once becomes a temporary, the
-    rest are written inline (sympy.cse's sub-product matching is not used:
-    XLA's own CSE and fusion handle what is left, and it miscombined products
-    of these expressions in sympy 1.14).
+    every compound node referenced more than once becomes a temporary (and
+    any whose text grows past 400 characters), the rest are written inline
+    (sympy.cse's sub-product matching is not used: XLA's own CSE and fusion
+    handle what is left, and it miscombined products of these expressions
+    in sympy 1.14). ``pr`` is the printer (Python or C) whose text is yielded.
     """
     counts = _use_counts(outputs)
-    names = {s: n for s, n in zip(arg_syms, arg_names, strict=True)}
-    pr = Printer(names)
-    lines = [f"def {name}(_m, {', '.join(arg_names)}):"]
-    if doc:
-        lines.append(f'    """{doc}"""')
-    n_temps = 0
     # post-order over the DAG: children before parents, so temporaries are defined before use
     order, seen = [], set()
     stack = [(e, False) for e in reversed(outputs)]
@@ -147,14 +142,25 @@ def function_source(name: str, arg_names: list[str], arg_syms: list, outputs: li
         else:
             stack.append((e, True))
             stack.extend((a, False) for a in reversed(e.args))
+    n_temps = 0
     for e in order:
-        if counts.get(e, 0) > 1 or len(pr(e)) > 400:
-            text = pr(e)
+        text = pr(e)
+        if counts.get(e, 0) > 1 or len(text) > 400:
             tmp = f"t{n_temps}"
             n_temps += 1
-            names[e] = tmp
-            lines.append(f"    {tmp} = {text}")
+            yield tmp, text, e
+            pr.names[e] = tmp
+
+
+def function_source(name: str, arg_names: list[str], arg_syms: list, outputs: list, doc: str = "") -> tuple[str, int]:
+    """(Python source of ``def name(_m, *args)``, number of temporaries); temporaries as in :func:`schedule`."""
+    pr = Printer({s: n for s, n in zip(arg_syms, arg_names, strict=True)})
+    lines = [f"def {name}(_m, {', '.join(arg_names)}):"]
+    if doc:
+        lines.append(f'    """{doc}"""')
+    temps = [f"    {tmp} = {text}" for tmp, text, _ in schedule(outputs, pr)]
+    lines += temps
     lines.append("    return (")
     lines += [f"        {pr(e)}," for e in outputs]
     lines.append("    )")
-    return "\n".join(lines) + "\n", n_temps
+    return "\n".join(lines) + "\n", len(temps)

@@ -157,6 +157,7 @@ class SweepStore:
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
+            fast_backend=_fast_backend(s),
             summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance(device)),
         )  # fmt: skip
 
@@ -269,3 +270,13 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
     for a in spec.axes:
         ds[a.key].attrs.update(scale=a.scale, relative=int(a.relative))
     return ds
+
+
+def _fast_backend(spec: SweepSpec) -> str:
+    """Which right-hand side the chunks are computed with: "reference", or the fast path's backend here
+    ("c" or "xla", jaxmm.systems.closed_form.resolve_backend; Dask workers resolve it the same way)."""
+    if not spec.fast:
+        return "reference"
+    from ..systems.closed_form import resolve_backend
+
+    return resolve_backend(True, spec.dtype)

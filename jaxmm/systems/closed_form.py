@@ -18,6 +18,7 @@ are batched and swept exactly as on the reference path.
 from __future__ import annotations
 
 import functools
+import os
 import threading
 import warnings
 
@@ -59,12 +60,63 @@ def default_ops():
     return namespaces.FAST_JAX if jax.default_backend() == "cpu" else namespaces.JAX
 
 
-def closed_loop_rhs(system, *, mode, coriolis, correction, exact_model, example, ops=None):
+BACKENDS = ("auto", "c", "xla")
+BACKEND_ENV = "JAXMM_FAST_BACKEND"
+_WARNED: set = set()
+
+
+def backend_choice() -> str:
+    """``$JAXMM_FAST_BACKEND`` (auto, c or xla; default auto), checked."""
+    choice = os.environ.get(BACKEND_ENV, "auto").strip().lower() or "auto"
+    if choice not in BACKENDS:
+        raise ValueError(f"${BACKEND_ENV} must be one of {', '.join(BACKENDS)}, got {choice!r}")
+    return choice
+
+
+def c_unavailable(dtype) -> str | None:
+    """Why the C kernels cannot run here for ``dtype`` (None if they can; probes the compiler once)."""
+    from ..codegen import c
+
+    if jax.default_backend() != "cpu":
+        return f"the default JAX backend is {jax.default_backend()}, not cpu"
+    if jnp.dtype(dtype) != jnp.float64:
+        return "the C kernels are float64 only"
+    return c.probe()
+
+
+def resolve_backend(fast, dtype) -> str:
+    """The fast-path backend that ``fast`` (True/"auto", "c" or "xla") means here: "c" or "xla".
+
+    "auto" (and True) follow ``$JAXMM_FAST_BACKEND`` (default auto): the C kernel where it runs
+    (CPU, float64, a working C compiler), else XLA; a missing or broken compiler is warned about
+    once. "c" where it cannot run raises ValueError naming why.
+    """
+    choice = backend_choice() if fast is True or fast == "auto" else fast
+    if choice not in BACKENDS:
+        raise ValueError(f"fast must be True, False or one of {BACKENDS}, got {fast!r}")
+    if choice == "xla":
+        return "xla"
+    why = c_unavailable(dtype)
+    if why is None:
+        return "c"
+    if choice == "c":
+        raise ValueError(f"the C fast path cannot run here: {why}")
+    if why not in _WARNED and "float64 only" not in why and "not cpu" not in why:  # expected: not worth a warning
+        _WARNED.add(why)
+        warnings.warn(f"jaxmm: fast path on XLA instead of the C kernel ({why})", stacklevel=3)
+    return "xla"
+
+
+def closed_loop_rhs(system, *, mode, coriolis, correction, exact_model, example, ops=None, backend=None):
     """f(x, gains, plant, nominal, task) -> (xdot, StepInfo), like ``system.rhs``, in closed form.
 
-    ``ops``: a :mod:`jaxmm.codegen.namespaces` namespace (default :func:`default_ops`).
-    Where the loop has no closed form (a primitive without a symbolic rule),
-    warns and returns the reference ``system.rhs``.
+    The returned function has an attribute ``rate``: the same signature, returning xdot only
+    (what RK4's stages 2-4 need; with the C kernel that is a smaller kernel of its own).
+
+    ``backend``: "c" (the compiled kernels of :mod:`jaxmm.codegen.c`: CPU, float64, a C compiler),
+    "xla" (the generated JAX code on ``ops``, default :func:`default_ops`; also whenever ``ops`` is
+    given), or None/"auto" (:func:`resolve_backend`). Where the loop has no closed form (a primitive
+    without a symbolic rule), warns and returns the reference ``system.rhs``.
     """
     try:
         cf = derive(system, mode=mode, coriolis=coriolis, correction=correction, exact_model=exact_model,
@@ -73,8 +125,26 @@ def closed_loop_rhs(system, *, mode, coriolis, correction, exact_model, example,
         # e.g. a ParametricCurve path (its projection searches a grid): keep the reference path
         warnings.warn(f"jaxmm: no closed form for this {system.name} loop ({e}); using the autodiff path",
                       stacklevel=3)  # fmt: skip
-        return functools.partial(system.rhs, mode=mode, coriolis=coriolis, correction=correction)
+        rhs = functools.partial(system.rhs, mode=mode, coriolis=coriolis, correction=correction)
+        return _with_rate(rhs, lambda *a: rhs(*a)[0])
+    if ops is None and resolve_backend(backend or "auto", jnp.result_type(example[0])) == "c":
+        cf.c_targets()  # build now: a compiler error surfaces here, not inside XLA
+        if exact_model:
+            return _with_rate(lambda x, g, p, n, t: cf.ffi(x, g, n, t),
+                              lambda x, g, p, n, t: cf.ffi(x, g, n, t, first=True))  # fmt: skip
+        return _with_rate(lambda x, g, p, n, t: cf.ffi(x, g, p, n, t),
+                          lambda x, g, p, n, t: cf.ffi(x, g, p, n, t, first=True))  # fmt: skip
     ops = ops or default_ops()
     if exact_model:
-        return lambda x, g, p, n, t: cf(x, g, n, t, ops=ops)
-    return lambda x, g, p, n, t: cf(x, g, p, n, t, ops=ops)
+        rhs = lambda x, g, p, n, t: cf(x, g, n, t, ops=ops)  # noqa: E731
+    else:
+        rhs = lambda x, g, p, n, t: cf(x, g, p, n, t, ops=ops)  # noqa: E731
+    return _with_rate(rhs, lambda *a: rhs(*a)[0])
+
+
+def _with_rate(rhs, rate):
+    def f(*args):
+        return rhs(*args)
+
+    f.rate = rate
+    return f
