@@ -246,10 +246,11 @@ class Simulator:
         args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
         exact = _same_values(args["plant"], args["nominal"])
         sharding = batch_sharding(size) if self.shard else None
-        if sharding is not None:
-            args = {name: (jax.device_put(v, sharding) if ax == 0 else v)
-                    for (name, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
-        xs, taus, diag, metrics = self._jitted(**args, in_axes=in_axes, exact_model=exact,
+        placed = args
+        if sharding is not None:  # batched arguments split over the host devices (jaxmm.host_devices)
+            placed = {name: (jax.device_put(v, sharding) if ax == 0 else v)
+                      for (name, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
+        xs, taus, diag, metrics = self._jitted(**placed, in_axes=in_axes, exact_model=exact,
                                                mesh=None if sharding is None else sharding.mesh)  # fmt: skip
         t = np.arange(self.n_save + 1) * self.save_every * self.dt
         return Result(

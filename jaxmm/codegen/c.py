@@ -52,7 +52,7 @@ from . import symbolic as S
 
 BLK = 4  # rollouts per block: one AVX2 float64 vector (measured faster than 8 lanes of AVX-512 here)
 # Bump when kernel_source's output changes (the block functions and handlers are cached with the Python source).
-C_VERSION = 1
+C_VERSION = 1  # (the prelude is not part of it: it is prepended at build time, keyed there)
 
 _CFUNCS = {
     sp.sin: "vsin", sp.cos: "vcos", sp.tan: "vtan", sp.exp: "vexp", sp.log: "vlog", sp.tanh: "vtanh",
@@ -73,37 +73,41 @@ PRELUDE = r"""
 #include <string.h>
 #include "xla/ffi/api/c_api.h"
 
+/* Always inlined: gcc -O2 otherwise keeps vsincos out of line, so sin(x) and cos(x) of one x cost two calls
+   and two reductions instead of sharing one (measured: 22 calls in the (nh,h) kernels). */
+#define JM_INLINE static inline __attribute__((always_inline))
+
 typedef double vd __attribute__((vector_size(8 * BLK)));
 typedef int64_t vl __attribute__((vector_size(8 * BLK)));
 #define VD(c) ((vd){0} + (double)(c))
 #define VL_TRUE ((vl){0} == (vl){0})
 #define VL_FALSE ((vl){0} != (vl){0})
 
-static inline vd vsel(vl m, vd a, vd b) { return (vd)((m & (vl)a) | (~m & (vl)b)); }
-static inline vl vsel_l(vl m, vl a, vl b) { return (m & a) | (~m & b); }
+JM_INLINE vd vsel(vl m, vd a, vd b) { return (vd)((m & (vl)a) | (~m & (vl)b)); }
+JM_INLINE vl vsel_l(vl m, vl a, vl b) { return (m & a) | (~m & b); }
 #define LANEWISE1(name, f) \
-  static inline vd name(vd x) { vd r; for (int i = 0; i < BLK; i++) r[i] = f(x[i]); return r; }
+  JM_INLINE vd name(vd x) { vd r; for (int i = 0; i < BLK; i++) r[i] = f(x[i]); return r; }
 #define LANEWISE2(name, f) \
-  static inline vd name(vd x, vd y) { vd r; for (int i = 0; i < BLK; i++) r[i] = f(x[i], y[i]); return r; }
+  JM_INLINE vd name(vd x, vd y) { vd r; for (int i = 0; i < BLK; i++) r[i] = f(x[i], y[i]); return r; }
 LANEWISE1(vsqrt, sqrt) LANEWISE1(vfloor, floor) LANEWISE1(vtrunc, trunc) LANEWISE1(vrint, nearbyint)
 LANEWISE1(vtan, tan) LANEWISE1(vexp, exp) LANEWISE1(vlog, log) LANEWISE1(vtanh, tanh)
 LANEWISE1(vacos, acos) LANEWISE1(vasin, asin) LANEWISE1(vatan, atan) LANEWISE2(vpow, pow)
 
-static inline vd vfabs(vd x) { return (vd)((vl)x & ((vl){0} + INT64_MAX)); }
-static inline vl vsignbit(vd x) { return (vl)x < 0; }
-static inline vd vmax(vd a, vd b) { return vsel((a > b) | (a != a), a, b); }  /* NaN-propagating, as XLA */
-static inline vd vmin(vd a, vd b) { return vsel((a < b) | (a != a), a, b); }
-static inline vd vsign(vd x) { return vsel(x > 0.0, VD(1.0), vsel(x < 0.0, VD(-1.0), x)); }
-static inline vl visfinite(vd x) { return (x - x) == 0.0; }
-static inline vd vpowi(vd x, int n) { vd r = VD(1.0); for (int i = 0; i < n; i++) r *= x; return r; }
-static inline vd vfmod(vd a, vd b) {  /* C fmod (= lax.rem) for moderate quotients, without libm */
+JM_INLINE vd vfabs(vd x) { return (vd)((vl)x & ((vl){0} + INT64_MAX)); }
+JM_INLINE vl vsignbit(vd x) { return (vl)x < 0; }
+JM_INLINE vd vmax(vd a, vd b) { return vsel((a > b) | (a != a), a, b); }  /* NaN-propagating, as XLA */
+JM_INLINE vd vmin(vd a, vd b) { return vsel((a < b) | (a != a), a, b); }
+JM_INLINE vd vsign(vd x) { return vsel(x > 0.0, VD(1.0), vsel(x < 0.0, VD(-1.0), x)); }
+JM_INLINE vl visfinite(vd x) { return (x - x) == 0.0; }
+JM_INLINE vd vpowi(vd x, int n) { vd r = VD(1.0); for (int i = 0; i < n; i++) r *= x; return r; }
+JM_INLINE vd vfmod(vd a, vd b) {  /* C fmod (= lax.rem) for moderate quotients, without libm */
   vd q = vtrunc(a / b), r = a - q * b;
   vd bb = vsel(vsignbit(a), -vfabs(b), vfabs(b));
   r = vsel((r != 0.0) & (vsignbit(r) != vsignbit(a)), r + bb, r);
   return vsel(vfabs(r) >= vfabs(b), r - bb, r);
 }
 
-static inline void vsincos(vd x, vd* sin_out, vd* cos_out) {
+JM_INLINE void vsincos(vd x, vd* sin_out, vd* cos_out) {
   const double p1 = 0x1.921fb54400000p+0, p2 = 0x1.0b4611a600000p-34, p3 = 0x1.3198a2e037073p-69;
   vd k = vrint(x * 0.63661977236758134308);
   vd t = x - k * p1, w = k * p2, r = t - w;
@@ -128,9 +132,9 @@ static inline void vsincos(vd x, vd* sin_out, vd* cos_out) {
   *sin_out = vsel(q >= 2.0, -sv, sv);
   *cos_out = vsel((q == 1.0) | (q == 2.0), -cv, cv);
 }
-static inline vd vsin(vd x) { vd s, c; vsincos(x, &s, &c); return s; }
-static inline vd vcos(vd x) { vd s, c; vsincos(x, &s, &c); return c; }
-static inline vd vatan2(vd y, vd x) {
+JM_INLINE vd vsin(vd x) { vd s, c; vsincos(x, &s, &c); return s; }
+JM_INLINE vd vcos(vd x) { vd s, c; vsincos(x, &s, &c); return c; }
+JM_INLINE vd vatan2(vd y, vd x) {
   const double pio4_hi = 0x1.921fb54442d18p-1, pio4_lo = 0x1.1a62633145c07p-55, tan_pi_8 = 0.41421356237309503;
   vd ax = vfabs(x), ay = vfabs(y);
   vd n = vmin(ax, ay), d = vmax(ax, ay);
@@ -192,6 +196,7 @@ static int jm_batch_strides(const XLA_FFI_Buffer* buf, int64_t rank, const int64
 
 /* Flat index b -> its multi-index over the k batch dimensions (k divisions per rollout, shared by all leaves). */
 static void jm_unravel(int64_t b, int64_t k, const int64_t* bdims, int64_t* idx) {
+  if (k == 1) { idx[0] = b; return; }  /* the common case (one vmap): no integer divisions */
   for (int64_t j = k - 1; j >= 0; j--) { idx[j] = b % bdims[j]; b /= bdims[j]; }
 }
 static int64_t jm_offset(int64_t k, const int64_t* idx, const int64_t* strides) {
