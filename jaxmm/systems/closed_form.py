@@ -25,7 +25,7 @@ import warnings
 import jax
 import jax.numpy as jnp
 
-from ..codegen import ClosedForm, Unsupported, closed_form, namespaces
+from ..codegen import ClosedForm, Unsupported, c, closed_form, namespaces
 
 _CACHE: dict = {}
 _LOCK = threading.RLock()
@@ -75,8 +75,6 @@ def backend_choice() -> str:
 
 def c_unavailable(dtype) -> str | None:
     """Why the C kernels cannot run here for ``dtype`` (None if they can; probes the compiler once)."""
-    from ..codegen import c
-
     if jax.default_backend() != "cpu":
         return f"the default JAX backend is {jax.default_backend()}, not cpu"
     if jnp.dtype(dtype) != jnp.float64:
@@ -128,7 +126,13 @@ def closed_loop_rhs(system, *, mode, coriolis, correction, exact_model, example,
         rhs = functools.partial(system.rhs, mode=mode, coriolis=coriolis, correction=correction)
         return _with_rate(rhs, lambda *a: rhs(*a)[0])
     if ops is None and resolve_backend(backend or "auto", jnp.result_type(example[0])) == "c":
-        cf.c_targets()  # build now: a compiler error surfaces here, not inside XLA
+        # Build now, so that a compiler error surfaces here, not inside XLA. No silent fallback: the
+        # caller (Simulator.fast, run.json, the sweep store) has already recorded "c" as the backend.
+        try:
+            cf.c_targets()
+        except c.BuildError as e:
+            raise RuntimeError(f"jaxmm: the C kernel of the {system.name} {mode} loop failed to build "
+                               f"(set {BACKEND_ENV}=xla to use the XLA fast path): {e}") from None  # fmt: skip
         if exact_model:
             return _with_rate(lambda x, g, p, n, t: cf.ffi(x, g, n, t),
                               lambda x, g, p, n, t: cf.ffi(x, g, n, t, first=True))  # fmt: skip
