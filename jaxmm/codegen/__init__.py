@@ -185,7 +185,7 @@ def _closed_form(fn, example_args, name, use_cache):
     path = cache_dir() / f"{name}_{key}.py"
     arg_names = _arg_names(example_args)
     c_path = path.with_suffix(".c")
-    c_ok = all(jax.numpy.result_type(v) == np.float64 for v in [*leaves, *out_leaves])
+    c_ok = bool(out_leaves) and all(jax.numpy.result_type(v) == np.float64 for v in [*leaves, *out_leaves])
     source = path.read_text() if use_cache and path.exists() and (c_path.exists() or not c_ok) else None
     c_source = c_path.read_text() if source is not None and c_ok else None
     if source is None:
@@ -209,10 +209,13 @@ def _closed_form(fn, example_args, name, use_cache):
 
             n_first = int(np.prod(out_leaves[0].shape)) if out_leaves else 0
             out_shapes = [tuple(o.shape) for o in out_leaves]
-            c_source = "".join(
-                c.kernel_source(f"{name}_{v}", syms, arg_names, outs_v, in_shapes, shapes_v)
-                for v, outs_v, shapes_v in (("all", flat, out_shapes), ("first", flat[:n_first], out_shapes[:1]))
-            )  # fmt: skip
+            try:
+                c_source = "".join(
+                    c.kernel_source(f"{name}_{v}", syms, arg_names, outs_v, in_shapes, shapes_v)
+                    for v, outs_v, shapes_v in (("all", flat, out_shapes), ("first", flat[:n_first], out_shapes[:1]))
+                )  # fmt: skip
+            except Unsupported:  # a function the C printer lacks: the Python closed form still stands
+                c_source = None
         if use_cache:
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
