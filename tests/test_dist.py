@@ -184,10 +184,19 @@ def cluster():
         yield lc, client
 
 
+def _executing(dask_worker):
+    return dask_worker.state.executing_count  # includes cancelled tasks still running in a thread
+
+
 def _idle(client, timeout=60):
-    """Wait until the cluster runs no task (cancelled ones included) and has two workers."""
+    """Wait until the cluster runs no task (cancelled ones included) and has two workers.
+
+    The scheduler forgets a cancelled task at once (``processing`` is empty), but its worker thread runs on
+    and may still write its chunk: the workers' own count of executing tasks covers those.
+    """
     deadline = time.monotonic() + timeout
-    while any(client.processing().values()) or len(client.nthreads()) < 2:
+    while (any(client.processing().values()) or len(client.nthreads()) < 2
+           or any(client.run(_executing).values())):  # fmt: skip
         assert time.monotonic() < deadline, "the cluster did not settle"
         time.sleep(0.05)
 
