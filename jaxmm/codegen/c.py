@@ -52,7 +52,7 @@ from . import symbolic as S
 
 BLK = 4  # rollouts per block: one AVX2 float64 vector (measured faster than 8 lanes of AVX-512 here)
 # Bump when kernel_source's output changes (the block functions and handlers are cached with the Python source).
-C_VERSION = 1  # (the prelude is not part of it: it is prepended at build time, keyed there)
+C_VERSION = 2  # (the prelude is not part of it: it is prepended at build time, keyed there)
 
 _CFUNCS = {
     sp.sin: "vsin", sp.cos: "vcos", sp.tan: "vtan", sp.exp: "vexp", sp.log: "vlog", sp.tanh: "vtanh",
@@ -233,6 +233,8 @@ XLA_FFI_Error* {handler}(XLA_FFI_CallFrame* frame) {{
     if (frame->args.types[i] != XLA_FFI_ArgType_BUFFER || b->dtype != XLA_FFI_DataType_F64 ||
         !jm_batch_strides(b, in_rank[i], in_dims[i], k, in_size[i], in_str[i]))
       return jm_error(frame->api, "{name}: an argument is not float64 of the traced shape (with batch dims)");
+    for (int64_t j = 0; j < k; j++) if (b->dims[j] != 1 && b->dims[j] != bdims[j])
+      return jm_error(frame->api, "{name}: an argument's batch dimensions do not match the results'");
     in_ptr[i] = (const double*)b->data;
   }}
   for (int64_t i = 0; i < {n_out_leaves}; i++) {{
