@@ -311,20 +311,14 @@ class CPrinter(emit.Printer):
             return super().__call__(e)
         raise S.Unsupported(f"no C printer for {func.__name__}")
 
-    def _pow(self, base, ex):
-        b = self(base)
-        if ex.is_Integer:
-            n = int(ex)
-            if n == 1:
-                return b
-            p = f"vpowi({b}, {abs(n)})" if n != -1 else b
-            return p if n > 0 else f"(1.0 / {p})"
-        if ex.is_Rational and ex.q == 2:
-            p = int(ex.p)
-            k = abs(p) // 2
-            mag = f"vsqrt({b})" if k == 0 else f"(vpowi({b}, {k}) * vsqrt({b}))"
-            return mag if p > 0 else f"(1.0 / {mag})"
-        return f"vpow({b}, {self(ex)})"
+    def _ipow(self, b, n):
+        return f"vpowi({b}, {n})"
+
+    def _sqrt(self, b):
+        return f"vsqrt({b})"
+
+    def _power(self, b, e):
+        return f"vpow({b}, {e})"
 
 
 def _braced(rows):

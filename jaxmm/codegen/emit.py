@@ -92,15 +92,25 @@ class Printer:
             if n == 1:
                 return b
             if n > 0:
-                return f"({b} ** {n})"
-            return f"(1.0 / {b} ** {-n})" if n != -1 else f"(1.0 / {b})"
+                return f"({self._ipow(b, n)})"
+            return f"(1.0 / {self._ipow(b, -n)})" if n != -1 else f"(1.0 / {b})"
         if ex.is_Rational and ex.q == 2:
             p = int(ex.p)
-            root = f"_m.sqrt({b})"
+            root = self._sqrt(b)
             k = abs(p) // 2
-            mag = root if k == 0 else f"({b} ** {k} * {root})" if k > 1 else f"({b} * {root})"
+            mag = root if k == 0 else f"({self._ipow(b, k)} * {root})" if k > 1 else f"({b} * {root})"
             return mag if p > 0 else f"(1.0 / {mag})"
-        return f"_m.power({b}, {self(ex)})"
+        return self._power(b, self(ex))
+
+    # The three spellings a printer for another language overrides (jaxmm.codegen.c.CPrinter).
+    def _ipow(self, b: str, n: int) -> str:  # b ** n for an integer n >= 2
+        return f"{b} ** {n}"
+
+    def _sqrt(self, b: str) -> str:
+        return f"_m.sqrt({b})"
+
+    def _power(self, b: str, e: str) -> str:
+        return f"_m.power({b}, {e})"
 
 
 def _use_counts(outputs) -> dict:
