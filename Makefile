@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: run test test-slow lint clean
+.PHONY: run test test-slow lint format clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -23,15 +23,20 @@ run: $(VENV)/.installed
 	@echo "Quickstart sweep report: $(OUT)/quickstart/report/report.html"
 
 test: $(VENV)/.installed
-	$(BIN)/ruff check jaxmm tests
+	$(BIN)/ruff check jaxmm tests benchmarks
+	$(BIN)/ruff format --check jaxmm tests benchmarks
 	$(BIN)/python -m pytest -q
 
 test-slow: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m slow
 
 lint: $(VENV)/.installed
-	$(BIN)/ruff check jaxmm tests
-	$(BIN)/ruff format --check jaxmm tests
+	$(BIN)/ruff check jaxmm tests benchmarks
+	$(BIN)/ruff format --check jaxmm tests benchmarks
+
+format: $(VENV)/.installed
+	$(BIN)/ruff format jaxmm tests benchmarks
+	$(BIN)/ruff check --fix jaxmm tests benchmarks
 
 clean:
 	rm -rf $(VENV) $(OUT)

@@ -1,37 +1,53 @@
 """jaxmm: JAX-vectorised batch simulator for path following of nonholonomic mobile manipulators.
 
-Implements MODEL.md (the project's normative spec) for the two mobile
-manipulators of Mazur & Szakiel: a unicycle with a holonomic RTR arm, type
-(nh,h) (system ``"nhh"``), and a unicycle with a nonholonomic 3-pendulum,
-type (nh,nh) (system ``"nhnh"``).
+Implements the model of ``docs/model.md`` for the two mobile manipulators of
+Mazur & Szakiel: a unicycle with a holonomic RTR arm, type (nh,h) (system
+``"nhh"``), and a unicycle with a nonholonomic 3-pendulum, type (nh,nh) (system
+``"nhnh"``).
 
-The package never changes ``jax.config``: float64 (the default for
-correctness) needs ``jax.config.update("jax_enable_x64", True)`` first.
-Importing it does ask XLA for one CPU host device per core (before JAX's
-backend starts; ``JAXMM_HOST_DEVICES=1`` opts out), so batches use every
-core: see :mod:`jaxmm.host_devices`.
+Importing the package changes nothing and loads nothing heavy: the names below
+are loaded on first use. It never changes ``jax.config`` by itself; what a
+program should call first, before any JAX computation::
+
+    import jax, jaxmm
+    jax.config.update("jax_enable_x64", True)  # float64, the default for correctness
+    jaxmm.use_host_devices()                   # one XLA CPU device per core (batches use every core)
+
+Layout (each layer imports only those before it): the physics and control laws
+(``models``, ``paths``, ``controllers``, ``systems``), the integrator and its
+summaries (``integrate``, ``summaries``, ``diagnostics``), the generated fast path
+(``fastpath``), the vector fields and the simulator (``fields``, ``simulate``,
+``scenarios``), then the edges: ``studies`` (sweeps, condition studies, tuning),
+``report`` (figures, maps, HTML) and ``cli``.
 """
 
-import warnings as _warnings
+from __future__ import annotations
 
-from . import host_devices as _host_devices
-
-try:
-    _host_devices.configure()
-except ValueError as _e:  # a bad $JAXMM_HOST_DEVICES must not make the package unimportable
-    _warnings.warn(f"jaxmm: {_e}; using XLA's default (one CPU device)", stacklevel=2)
-
-from . import diagnostics, paths  # noqa: E402
-from .errors import InputError  # noqa: E402
-from .integrate import rk4_step, rollout  # noqa: E402
-from .scenario import Scenario, apply_overrides, scenario  # noqa: E402
-from .simulate import Result, Simulator, grid, stack, step_plan  # noqa: E402
-from .systems import NHH, NHNH, SYSTEMS, get_system  # noqa: E402
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "InputError", "Result", "Scenario", "apply_overrides", "scenario", "Simulator", "grid", "stack", "step_plan",
-    "rk4_step", "rollout",
-    "NHH", "NHNH", "SYSTEMS", "get_system", "diagnostics", "paths",
-]  # fmt: skip
+# public name -> the module that defines it (loaded on first access, PEP 562)
+_EXPORTS = {
+    "InputError": "errors",
+    "Settings": "runtime", "use_host_devices": "runtime",
+    "Result": "simulate", "Simulator": "simulate", "grid": "simulate", "stack": "simulate", "step_plan": "simulate",
+    "VectorField": "integrate", "rk4_step": "integrate", "rollout": "integrate",
+    "Scenario": "scenarios", "apply_overrides": "scenarios", "scenario": "scenarios",
+    "NHH": "systems", "NHNH": "systems", "SYSTEMS": "systems", "get_system": "systems",
+    "reference_field": "fields", "generated_field": "fields",
+}  # fmt: skip
+
+__all__ = [*_EXPORTS, "__version__"]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'jaxmm' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

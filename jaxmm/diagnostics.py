@@ -1,7 +1,8 @@
 """Per-rollout diagnostics, accumulated inside the compiled scan as codes.
 
 Nothing here raises inside compiled code: problems are bits in ``flags``
-(an int32 bitmask), turned into words at the edges by :func:`describe`.
+(an int32 bitmask, the bits of :mod:`jaxmm.outcomes`), turned into words at the
+edges by :func:`jaxmm.outcomes.describe_flags`.
 """
 
 from __future__ import annotations
@@ -10,28 +11,16 @@ import jax
 import jax.numpy as jnp
 
 from ._pytree import frozen
-
-NONFINITE = 1  # a state or torque became NaN/inf
-FRENET_PLATFORM = 2  # the platform left its Frenet validity region, 1 - c l <= tol
-FRENET_ARM = 4  # the (nh,nh) tip left its Frenet validity region
-SINGULAR = 8  # K_l (nh,nh) or J (nh,h) near-singular: rcond < tol
-
-FLAG_NAMES = {
-    NONFINITE: "non-finite state or torque",
-    FRENET_PLATFORM: "platform Frenet validity lost (1 - c l <= 0)",
-    FRENET_ARM: "arm Frenet validity lost (1 - c l_m <= 0)",
-    SINGULAR: "K_l or J near-singular",
-}
+from .outcomes import FLAG_BITS, FLAG_FRENET_ARM, FLAG_FRENET_PLATFORM, FLAG_NONFINITE, FLAG_SINGULAR
 
 
 @frozen
 class Diagnostics:
     """Per-rollout diagnostics (one rollout; batched results carry a leading axis).
 
-    ``flags``: int32 bitmask of the codes above; ``first_flag_step``: step index
-    at which the first flag was raised (-1 if none); ``first_step`` (4,): the
-    same per flag, in the order NONFINITE, FRENET_PLATFORM, FRENET_ARM,
-    SINGULAR; ``peak_tau`` (n_tau,):
+    ``flags``: int32 bitmask of :mod:`jaxmm.outcomes`' flag bits; ``first_flag_step``:
+    step index at which the first flag was raised (-1 if none); ``first_step`` (4,): the
+    same per flag, in bit order (:data:`jaxmm.outcomes.FLAG_BITS`); ``peak_tau`` (n_tau,):
     max |tau_i| over the run; ``min_margin_platform``, ``min_margin_arm``: the
     smallest 1 - c l met; ``min_rcond``: smallest reciprocal condition number
     of K_l or J; ``max_kl_norm``: largest spectral norm of K_l (nh,nh) or J (nh,h).
@@ -52,7 +41,7 @@ def init(n_tau: int, dtype) -> Diagnostics:
     return Diagnostics(
         flags=jnp.array(0, jnp.int32),
         first_flag_step=jnp.array(-1, jnp.int32),
-        first_step=jnp.full(len(FLAG_NAMES), -1, jnp.int32),
+        first_step=jnp.full(len(FLAG_BITS), -1, jnp.int32),
         peak_tau=jnp.zeros(n_tau, dtype),
         min_margin_platform=inf,
         min_margin_arm=inf,
@@ -67,13 +56,13 @@ def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagno
     # Each flag needs its condition observed: a NaN margin or rcond (a state that
     # already blew up) raises only NONFINITE, not every other flag too.
     new = (
-        jnp.where(finite, 0, NONFINITE)
-        | jnp.where(info.margin_platform <= frenet_tol, FRENET_PLATFORM, 0)
-        | jnp.where(info.margin_arm <= frenet_tol, FRENET_ARM, 0)
-        | jnp.where(info.rcond < singular_tol, SINGULAR, 0)
+        jnp.where(finite, 0, FLAG_NONFINITE)
+        | jnp.where(info.margin_platform <= frenet_tol, FLAG_FRENET_PLATFORM, 0)
+        | jnp.where(info.margin_arm <= frenet_tol, FLAG_FRENET_ARM, 0)
+        | jnp.where(info.rcond < singular_tol, FLAG_SINGULAR, 0)
     ).astype(jnp.int32)
     first = jnp.where((d.first_flag_step < 0) & (new != 0), step, d.first_flag_step).astype(jnp.int32)
-    bits = jnp.array(list(FLAG_NAMES), jnp.int32)
+    bits = jnp.array(FLAG_BITS, jnp.int32)
     first_each = jnp.where((d.first_step < 0) & ((new & bits) != 0), step, d.first_step).astype(jnp.int32)
     return Diagnostics(
         flags=d.flags | new,
@@ -86,7 +75,3 @@ def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagno
         max_kl_norm=jnp.fmax(d.max_kl_norm, info.kl_norm),
     )
 
-
-def describe(flags: int) -> list[str]:
-    """Words for a flags bitmask (empty list: no problem met)."""
-    return [name for bit, name in FLAG_NAMES.items() if int(flags) & bit]

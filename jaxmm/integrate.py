@@ -1,19 +1,48 @@
-"""Fixed-step RK4 in ``lax.scan`` and the single-rollout function.
+"""Fixed-step RK4 in ``lax.scan``: one rollout of a vector field, with its summaries.
+
+A :class:`VectorField` is a value: a right-hand side ``field(x, args) -> (xdot,
+info)`` (``info`` carries what the summaries and diagnostics read: torques, errors,
+margins, conditioning, the Lyapunov function, a stiffness estimate; see
+:class:`jaxmm.systems.base.StepInfo`), optionally with an xdot-only ``rate`` and a
+fused RK4 ``step``. It is built before jit (:mod:`jaxmm.fields`: the autodiff
+reference or the generated closed form); :func:`rollout` neither knows nor imports
+how it was made.
 
 :func:`rollout` is a pure function of one system instance (no jit, no vmap):
-:class:`jaxmm.simulate.Simulator` jits and batches it at the edge, and it can
-be differentiated with ``jax.grad``.
+:class:`jaxmm.Simulator` jits and batches it at the edge, and it can be
+differentiated with ``jax.grad``.
 """
 
 from __future__ import annotations
 
-import functools
+import dataclasses
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 
 from . import summaries as _summ
 from .summaries import SummaryConfig
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class VectorField:
+    """A closed-loop right-hand side (static: hashed by identity, so one field compiles once).
+
+    ``fn(x, args) -> (xdot, info)``: x (n_x,), args any pytree (for the systems: (gains,
+    plant, nominal, task)). ``rate(x, args) -> xdot``, if given, must equal ``fn(x, args)[0]``
+    (RK4's stages 2-4 call it: a kernel that computes xdot alone). ``step(x, dt, args) ->
+    (x_next, info at x)``, if given, is one classical RK4 step equal to :func:`rk4_step` on
+    ``fn`` to rounding (a fused kernel). ``kind`` says what it is (recorded with results).
+    """
+
+    fn: Callable
+    rate: Callable | None = None
+    step: Callable | None = None
+    kind: str = "custom"
+
+    def __call__(self, x, args):
+        return self.fn(x, args)
 
 
 def rk4_step(f, x, dt, rate=None):
@@ -30,38 +59,28 @@ def rk4_step(f, x, dt, rate=None):
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), info
 
 
-def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, mode="dynamic",
-            coriolis="christoffel", correction=True, singular_tol=1e-6, frenet_tol=0.0,
-            summary: SummaryConfig | None = None, fast: bool = False):  # fmt: skip
-    """Integrate one closed loop for ``n_save * save_every`` RK4 steps of size ``dt``.
+def field_step(field: VectorField, x, dt, args):
+    """One RK4 step of ``field`` (its fused ``step`` when it has one): (x_next, info at x)."""
+    if field.step is not None:
+        return field.step(x, dt, args)
+    rate = None if field.rate is None else (lambda y: field.rate(y, args))
+    return rk4_step(lambda y: field(y, args), x, dt, rate)
+
+
+def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_tol=1e-6, frenet_tol=0.0,
+            summary: SummaryConfig | None = None):  # fmt: skip
+    """Integrate ``field`` from ``x0`` for ``n_save * save_every`` RK4 steps of size ``dt``.
 
     Returns ``(xs, taus, diag)``: states (n_save + 1, n_x) and torques
     (n_save + 1, n_tau) at t = k * save_every * dt, k = 0..n_save, and the
     :class:`~jaxmm.diagnostics.Diagnostics` of every step (and the end state).
     With ``summary`` (a :class:`~jaxmm.summaries.SummaryConfig`), a fourth
-    item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the decimated trajectory is kept:
-    memory does not grow with ``save_every``. In kinematic mode the velocity
-    slots are first set to zeta_r(x0). ``fast`` evaluates the right-hand side
-    through its generated closed form (:mod:`jaxmm.systems.closed_form`;
-    True picks the backend, or name it: "c" or "xla"; with C each RK4 step
-    is one fused kernel call, equal to :func:`rk4_step` on the C stage kernels
-    to rounding); an exact model is passed as ``plant is nominal``.
+    item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the
+    decimated trajectory is kept: memory does not grow with ``save_every``.
     """
     cfg = summary or SummaryConfig()
     n_steps = n_save * save_every
-    opts = dict(mode=mode, coriolis=coriolis, correction=correction)
-    if fast:
-        from .systems.closed_form import closed_loop_rhs
-
-        rhs = closed_loop_rhs(system, **opts, exact_model=plant is nominal, example=(x0, gains, plant, nominal, task),
-                              backend="auto" if fast is True else fast)  # fmt: skip
-        rate = lambda y: rhs.rate(y, gains, plant, nominal, task)  # noqa: E731
-        fused = rhs.step and (lambda x: rhs.step(x, dt, gains, plant, nominal, task))
-    else:
-        rhs, rate, fused = functools.partial(system.rhs, **opts), None, None
-
-    def f(x):
-        return rhs(x, gains, plant, nominal, task)
+    tau_shape = jax.eval_shape(field, x0, args)[1].tau
 
     def upd(acc, k, x, info):
         return _summ.update(acc, k, x, info, dt=dt, t_tail=cfg.tail_start * n_steps * dt, cfg=cfg,
@@ -69,7 +88,7 @@ def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, 
 
     def step(carry, j):
         x, acc, k, tau_saved = carry
-        x_new, info = fused(x) if fused else rk4_step(f, x, dt, rate)
+        x_new, info = field_step(field, x, dt, args)
         # The saved torque is the one applied at the block's first state (RK4 stage 1);
         # selecting it here keeps a single RK4 copy in the compiled loop body.
         tau_saved = jnp.where(j == 0, info.tau, tau_saved)
@@ -77,14 +96,13 @@ def rollout(system, x0, gains, plant, nominal, task, *, dt, n_save, save_every, 
 
     def block(carry, _):
         x, acc, k = carry
-        tau0 = jnp.zeros(system.mechanism.n_tau, x.dtype)
+        tau0 = jnp.zeros(tau_shape.shape, tau_shape.dtype)
         (x_end, acc, k, tau), _ = jax.lax.scan(step, (x, acc, k, tau0), jnp.arange(save_every))
         return (x_end, acc, k), (x, tau)
 
-    x0 = system.initial_state(x0, gains, nominal, task, mode)
-    acc0 = _summ.init(system.mechanism.n_tau, x0.dtype)
+    acc0 = _summ.init(tau_shape.shape[0], x0.dtype)
     (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)
-    _, infoT = f(xT)
+    _, infoT = field(xT, args)
     acc = upd(acc, k, xT, infoT)
     xs, taus = jnp.concatenate([xs, xT[None]]), jnp.concatenate([taus, infoT.tau[None]])
     if summary is None:

@@ -11,6 +11,12 @@ system's template (``system.paper_state()``, ``system.Gains()``,
 arguments must share the batch size B (use :func:`grid` for outer products).
 One ``jit`` per (which arguments are batched); new values of states, gains or
 parameters reuse the compiled code.
+
+The right-hand side is a :class:`~jaxmm.integrate.VectorField` built before jit
+(:mod:`jaxmm.fields`): by default the generated closed form (compiled C kernels on
+CPU in float64, else generated XLA code), ``rhs="reference"`` for the autodiff
+reference it is derived from. Its first use on a machine derives it (about 10 s
+for the (nh,nh) dynamic loop, then cached on disk) and says so.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -25,14 +32,19 @@ import numpy as np
 
 from .diagnostics import Diagnostics
 from .errors import InputError
-from .host_devices import batch_sharding
+from .fields import RHS_CHOICES, build_field, resolve_backend
 from .integrate import rollout
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
+from .runtime import BACKENDS, Settings
 from .summaries import RK4_STABILITY_BOUND, SummaryConfig
 from .systems import MODES, System, get_system
-from .systems.closed_form import resolve_backend
 
 _ARGS = ("x0", "gains", "plant", "nominal", "task")
+
+
+def _stderr(msg: str):
+    """The default progress sink: one line on stderr."""
+    print(f"jaxmm: {msg}", file=sys.stderr, flush=True)
 
 
 def step_plan(t_final: float, dt: float, save_dt: float | None):
@@ -54,6 +66,10 @@ def step_plan(t_final: float, dt: float, save_dt: float | None):
     want = max(1, min(n_steps, round(save_dt / dt_used)))
     divisors = [k for k in range(1, n_steps + 1) if n_steps % k == 0] if n_steps < 10**7 else [1]
     return n_steps, dt_used, min(divisors, key=lambda k: (abs(k - want), k))
+
+
+def _treedef(tree):
+    return jax.tree_util.tree_structure(tree)
 
 
 def _leaf_info(name, value, template):
@@ -96,7 +112,8 @@ class Result:
     ``diagnostics``: a Diagnostics of (...,)-shaped arrays; ``summary``: the
     in-scan metrics of :func:`jaxmm.summaries.finalize` (final/peak errors,
     settling time, convergence rate, outcome code, ...). ``inputs`` holds the
-    x0, gains, plant, nominal and task the rollouts used.
+    x0, gains, plant, nominal and task the rollouts used; ``field_kind`` what
+    evaluated the right-hand side (:attr:`Simulator.rhs_kind`, or a fallback).
     """
 
     system: System
@@ -109,6 +126,7 @@ class Result:
     inputs: dict
     batch_size: int | None
     dt: float
+    field_kind: str = "reference"
 
     def column(self, name: str) -> np.ndarray:
         """A state entry by its layout name, shape (..., n_save + 1)."""
@@ -126,26 +144,30 @@ class Simulator:
       save_dt: interval of the saved trajectory (None: start and end only).
       coriolis: "christoffel" (default; C_K = 0) or "alternative".
       correction: whether the dynamic controller adds C_K (paper (32), (38)).
-      singular_tol: rcond of K_l or J below which SINGULAR is flagged.
+      singular_tol: rcond of K_l or J below which the SINGULAR flag is raised.
       frenet_tol: 1 - c l at or below which Frenet validity counts as lost.
       summary: settings of the in-scan summaries (a SummaryConfig; default SummaryConfig()).
       dtype: "float64" (default; needs ``jax.config.update("jax_enable_x64", True)``)
         or "float32".
-      fast: evaluate the closed loop through its generated closed form
-        (:mod:`jaxmm.systems.closed_form`; same function, agreement with the
-        autodiff path tested to 1e-10; its first use derives it, about 10 s,
-        then it is cached on disk). True or "auto": the compiled C kernel
-        (:mod:`jaxmm.codegen.c`) on CPU in float64 with a C compiler, else
-        the generated XLA code ("xla"); ``$JAXMM_FAST_BACKEND`` can pin
-        either. ``self.fast`` says which one runs (False: the reference).
-      shard: split batches over the CPU host devices (:mod:`jaxmm.host_devices`)
+      rhs: "generated" (default): the closed form derived from the reference
+        (:mod:`jaxmm.fields`; agreement with it tested to 1e-12; its first use on a
+        machine derives it, about 10 s for the (nh,nh) dynamic loop, then it is
+        cached on disk); "reference": the autodiff right-hand side itself.
+      backend: how the generated form runs: "auto" (default: the compiled C kernel
+        on CPU in float64 where a C compiler works, else generated XLA code), "c"
+        or "xla". ``self.rhs_kind`` says what runs ("generated (c)", ...).
+      shard: split batches over the CPU host devices (:func:`jaxmm.use_host_devices`)
         when the batch divides evenly. Results agree with one device to
         rounding (1e-16 to 1e-15), not always bit for bit.
+      settings: a :class:`jaxmm.Settings` (cache directory, C compiler; default
+        Settings(): nothing read from the environment).
+      log: called with a message before long work (a derivation); default: a line
+        on stderr; None: silent.
     """
 
     def __init__(self, system, *, t_final, dt, mode="dynamic", save_dt=None, coriolis="christoffel",
                  correction=True, singular_tol=1e-6, frenet_tol=0.0, summary=None, dtype="float64",
-                 fast=False, shard=True):  # fmt: skip
+                 rhs="generated", backend="auto", shard=True, settings=None, log=_stderr):  # fmt: skip
         self.system = get_system(system)
         if mode not in MODES:
             raise InputError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -160,25 +182,36 @@ class Simulator:
                 "float64 needs JAX's x64 mode: call jax.config.update('jax_enable_x64', True) "
                 "before using jaxmm (or pass dtype='float32')"
             )
+        if rhs not in RHS_CHOICES:
+            raise InputError(f"rhs must be one of {list(RHS_CHOICES)}, got {rhs!r}")
+        if backend not in BACKENDS:
+            raise InputError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
         self.mode, self.coriolis, self.correction = mode, coriolis, bool(correction)
         self.shard = bool(shard)
         self.dtype = jnp.dtype(dtype)
-        if fast not in (False, True, "auto", "c", "xla"):
-            raise InputError(f"fast must be True, False, 'auto', 'c' or 'xla', got {fast!r}")
+        self.settings = settings if settings is not None else Settings()
+        self.log = log
+        self.rhs = rhs
         try:
-            self.fast = resolve_backend(fast, self.dtype) if fast else False
+            self.backend = resolve_backend(backend, self.dtype, self.settings) if rhs == "generated" else None
         except ValueError as e:
             raise InputError(str(e)) from None
         self.t_final = float(t_final) if isinstance(t_final, (int, float)) else t_final
         self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt, save_dt)
         self.n_save = self.n_steps // self.save_every
-        self._opts = dict(mode=mode, coriolis=coriolis, correction=self.correction,
-                          singular_tol=float(singular_tol), frenet_tol=float(frenet_tol),
-                          summary=summary if summary is not None else SummaryConfig(), fast=self.fast)  # fmt: skip
+        self._opts = dict(singular_tol=float(singular_tol), frenet_tol=float(frenet_tol),
+                          summary=summary if summary is not None else SummaryConfig())  # fmt: skip
+        self._fields: dict = {}
         self.n_traces = 0  # incremented each time the rollout is traced (compiled)
-        self._jitted = jax.jit(self._batched, static_argnames=("in_axes", "exact_model", "mesh"))
+        self._jitted = jax.jit(self._batched, static_argnames=("field", "in_axes", "mesh"))
         self._signals_jitted = jax.jit(self._signals_batched, static_argnames="axes")
-        self._stiffness_jitted = jax.jit(self._stiffness_batched, static_argnames="in_axes")
+        self._stiffness_jitted = jax.jit(self._stiffness_batched, static_argnames=("field", "in_axes"))
+
+    @property
+    def rhs_kind(self) -> str:
+        """What evaluates the right-hand side: "reference", "generated (c)" or "generated (xla)" (a
+        result's ``field_kind`` also tells a fallback to the reference)."""
+        return "reference" if self.rhs == "reference" else f"generated ({self.backend})"
 
     # --- defaults and validation -----------------------------------------------
     def templates(self):
@@ -209,7 +242,12 @@ class Simulator:
                     )
                 size, val = (arr.shape[0] if arr.ndim == 2 else None), arr
             else:
-                size, val = _leaf_info(name, val, tmpl[name])
+                template = tmpl[name]
+                if name == "task" and _treedef(val) != _treedef(template) and type(val) is type(template):
+                    # another kind of path (a circle, a parametric curve): the task is then its own template,
+                    # shared by every rollout (its pytree structure is part of the compiled configuration)
+                    template = jax.tree_util.tree_map(np.asarray, val)
+                size, val = _leaf_info(name, val, template)
             # NumPy, not jnp: converting on the host costs microseconds instead of a dispatch per leaf.
             args[name] = jax.tree_util.tree_map(lambda a: np.asarray(a, self.dtype), val)
             axes.append(None if size is None else 0)
@@ -221,16 +259,35 @@ class Simulator:
             )
         return args, tuple(axes), (next(iter(sizes.values())) if sizes else None)
 
+    # --- the vector field (built here, before jit) -------------------------------------------------------
+    def field(self, args: dict, in_axes: tuple):
+        """The VectorField for prepared arguments (cached per exact/mismatched model and argument structure):
+        derived and compiled now if needed, never inside a trace."""
+        exact = same_values(args["plant"], args["nominal"])
+        one = {n: v if ax is None else jax.tree_util.tree_map(lambda a: a[0], v)
+               for (n, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
+        leaves, tree = jax.tree_util.tree_flatten(one)
+        key = (exact, tree, tuple(np.shape(v) for v in leaves))
+        if key not in self._fields:
+            example = (one["x0"], (one["gains"], one["plant"], one["nominal"], one["task"]))
+            self._fields[key] = build_field(self.system, self.rhs, mode=self.mode, coriolis=self.coriolis,
+                                            correction=self.correction, exact_model=exact, example=example,
+                                            backend=self.backend or "auto", settings=self.settings,
+                                            log=self.log)  # fmt: skip
+        return self._fields[key]
+
     # --- compiled core -------------------------------------------------------------
-    def _single(self, x0, gains, plant, nominal, task):
-        return rollout(self.system, x0, gains, plant, nominal, task, dt=jnp.asarray(self.dt, self.dtype),
+    def _single(self, field, x0, gains, plant, nominal, task):
+        x = self.system.initial_state(x0, gains, nominal, task, self.mode)
+        return rollout(field, x, (gains, plant, nominal, task), dt=jnp.asarray(self.dt, self.dtype),
                        n_save=self.n_save, save_every=self.save_every, **self._opts)  # fmt: skip
 
-    def _batched(self, x0, gains, plant, nominal, task, in_axes, exact_model, mesh=None):
+    def _batched(self, x0, gains, plant, nominal, task, field, in_axes, mesh=None):
         self.n_traces += 1
-        single = self._single
-        if exact_model:  # pass one pytree as both, so the plant's reduction is reused (systems.base)
-            single = lambda x0, g, p, _n, tk: self._single(x0, g, p, p, tk)  # noqa: E731
+
+        def single(*a):
+            return self._single(field, *a)
+
         fn = single if all(a is None for a in in_axes) else jax.vmap(single, in_axes=in_axes)
         if mesh is not None:
             # Each host device runs the rollouts of its slice of the batch. Explicit (shard_map), not left
@@ -244,19 +301,20 @@ class Simulator:
     def run(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> Result:
         """Run the rollout(s); omitted arguments take the paper scenario's values."""
         args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
-        exact = _same_values(args["plant"], args["nominal"])
+        field = self.field(args, in_axes)
         sharding = batch_sharding(size) if self.shard else None
         placed = args
-        if sharding is not None:  # batched arguments split over the host devices (jaxmm.host_devices)
+        if sharding is not None:  # batched arguments split over the host devices (jaxmm.use_host_devices)
             placed = {name: (jax.device_put(v, sharding) if ax == 0 else v)
                       for (name, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
-        xs, taus, diag, metrics = self._jitted(**placed, in_axes=in_axes, exact_model=exact,
+        xs, taus, diag, metrics = self._jitted(**placed, field=field, in_axes=in_axes,
                                                mesh=None if sharding is None else sharding.mesh)  # fmt: skip
         t = np.arange(self.n_save + 1) * self.save_every * self.dt
         return Result(
             system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
             diagnostics=jax.tree_util.tree_map(np.asarray, diag),
             summary={k: np.asarray(v) for k, v in metrics.items()}, inputs=args, batch_size=size, dt=self.dt,
+            field_kind=field.kind,
         )  # fmt: skip
 
     def stiffness(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> np.ndarray:
@@ -265,13 +323,13 @@ class Simulator:
         stiffness * dt is the |lambda dt| RK4 meets at t = 0; shape (B,) or ().
         """
         args, in_axes, _ = self.prepare(x0, gains, plant, nominal, task)
-        return np.asarray(self._stiffness_jitted(**args, in_axes=in_axes))
+        field = self.field(args, in_axes)
+        return np.asarray(self._stiffness_jitted(**args, field=field, in_axes=in_axes))
 
-    def _stiffness_batched(self, x0, gains, plant, nominal, task, in_axes):
+    def _stiffness_batched(self, x0, gains, plant, nominal, task, field, in_axes):
         def one(x0, g, p, n, tk):
             x = self.system.initial_state(x0, g, n, tk, self.mode)
-            return self.system.rhs(x, g, p, n, tk, mode=self.mode, coriolis=self.coriolis,
-                                   correction=self.correction)[1].stiffness  # fmt: skip
+            return field(x, (g, p, n, tk))[1].stiffness
 
         fn = one if all(a is None for a in in_axes) else jax.vmap(one, in_axes=in_axes)
         return fn(x0, gains, plant, nominal, task)
@@ -295,6 +353,18 @@ class Simulator:
         return (fn if axes is None else jax.vmap(fn, in_axes=axes))(xs, gains, nominal, task)
 
 
+def batch_sharding(batch_size: int | None):
+    """A NamedSharding splitting axis 0 over the CPU devices, or None (one device, no batch, or a batch
+    that does not divide evenly: then one device runs it, with identical results)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.devices()
+    if batch_size is None or len(devices) < 2 or devices[0].platform != "cpu" or batch_size % len(devices):
+        return None
+    mesh = Mesh(devices, ("batch",))
+    return NamedSharding(mesh, PartitionSpec("batch"))
+
+
 def dt_classes(stiffness, dt_max: float, safety: float, k_max: int = 12) -> np.ndarray:
     """Step classes for ``dt = "auto"``: k >= 0 per rollout, the step being dt_max / 2**k.
 
@@ -312,7 +382,7 @@ def dt_classes(stiffness, dt_max: float, safety: float, k_max: int = 12) -> np.n
     return k.astype(int)
 
 
-def _same_values(a, b) -> bool:
+def same_values(a, b) -> bool:
     """Whether two parameter pytrees hold identical values (then the model is exact)."""
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     if len(la) != len(lb):

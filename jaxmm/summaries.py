@@ -17,12 +17,41 @@ import jax.numpy as jnp
 
 from . import diagnostics as _diag
 from ._pytree import frozen
+from .outcomes import CONVERGED, DIVERGED, LEFT_FRENET, NOT_CONVERGED, SINGULAR, UNRESOLVED
 
-# Outcome classes (codes; words in OUTCOMES).
-CONVERGED, NOT_CONVERGED, DIVERGED, LEFT_FRENET, SINGULAR, UNRESOLVED = range(6)
-OUTCOMES = ("converged", "not converged in time", "diverged", "left Frenet validity", "singular K_l/J",
-            "numerically unresolved")  # fmt: skip
 SUBSYSTEMS = ("platform", "arm")
+
+
+@dataclasses.dataclass(frozen=True)
+class Metric:
+    """What one entry of :func:`finalize`'s result is: trailing dimensions per rollout ("subsystem":
+    SUBSYSTEMS; "tau": the system's inputs), units, a long name, and whether it is an integer code."""
+
+    dims: tuple[str, ...]
+    units: str
+    long_name: str
+    integer: bool = False
+
+
+# The metrics of one rollout, in finalize's order: the one list the store, the CLI and the report read.
+METRICS = {
+    "initial_error": Metric(("subsystem",), "m, rad", "path-following error norm at t = 0"),
+    "final_error": Metric(("subsystem",), "m, rad", "path-following error norm at the horizon"),
+    "peak_error": Metric(("subsystem",), "m, rad", "largest path-following error norm"),
+    "settling_time": Metric(("subsystem",), "s", "last time the error was above tol (0: never)"),
+    "rate": Metric(("subsystem",), "1/s", "exponential convergence rate over the tail (fit of log error)"),
+    "lyapunov_increase_fraction": Metric((), "1", "fraction of steps where the Lyapunov function increased"),
+    "lyapunov_peak_increase": Metric((), "mixed", "largest one-step increase of the Lyapunov function"),
+    "lyapunov0": Metric((), "mixed", "Lyapunov function at t = 0"),
+    "max_lam_dt": Metric((), "1", "largest |lambda dt| RK4 met (stability bound 2.78)"),
+    "outcome": Metric((), "1", "outcome class (jaxmm.outcomes.OUTCOMES)", integer=True),
+    "flags": Metric((), "1", "diagnostic flags met (bitmask, jaxmm.outcomes.FLAG_NAMES)", integer=True),
+    "peak_tau": Metric(("tau",), "N m or N", "largest |input| applied"),
+    "max_kl_norm": Metric((), "1", "largest spectral norm of K_l (nh,nh) or J (nh,h)"),
+    "min_rcond": Metric((), "1", "smallest reciprocal condition number of K_l (nh,nh) or J (nh,h)"),
+    "min_margin_platform": Metric((), "1", "smallest 1 - c l of the platform"),
+    "min_margin_arm": Metric((), "1", "smallest 1 - c l_m of the (nh,nh) tip (inf: no arm Frenet frame)"),
+}
 
 # RK4's stability interval on the negative real axis is about [-2.785, 0]; on
 # the imaginary axis it is [-2.828i, 2.828i]. We use the smaller.
@@ -80,7 +109,7 @@ def init(n_tau: int, dtype) -> Accumulator:
 def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, singular_tol, frenet_tol):
     """Fold the state at step index ``step`` (time step * dt) and its StepInfo into ``acc``."""
     err = info.errors
-    t = step * dt
+    t = jnp.asarray(step, err.dtype) * dt
     in_fit = (t >= t_tail) & (err > cfg.log_floor) & jnp.isfinite(err)
     y = jnp.log(jnp.where(in_fit, err, 1.0))
     tt = jnp.where(in_fit, t - t_tail, 0.0)  # centred on the tail start: keeps the sums well scaled
@@ -118,13 +147,13 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     convergence rate, 1/s; NaN with fewer than 3 samples above the floor),
     ``lyapunov_increase_fraction`` (of steps), ``lyapunov_peak_increase``,
     ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``outcome`` (code, see
-    OUTCOMES), plus the diagnostics' fields.
+    :mod:`jaxmm.outcomes`), plus the diagnostics' fields: the entries of :data:`METRICS`, in order.
     """
     n, s1, s2, sy, sty = (acc.ls[i] for i in range(5))
     denom = n * s2 - s1**2
     slope = (n * sty - s1 * sy) / jnp.where(denom > 0, denom, 1.0)
     rate = jnp.where((n >= 3) & (denom > 0), -slope, jnp.nan)
-    settled_at = jnp.where(acc.last_above < 0, 0.0, (acc.last_above + 1) * dt)
+    settled_at = jnp.where(acc.last_above < 0, 0.0, (acc.last_above + 1).astype(acc.err_final.dtype) * dt)
     settling = jnp.where(acc.last_above >= n_steps, n_steps * dt, jnp.minimum(settled_at, n_steps * dt))
     d = acc.diag
     converged = jnp.all(acc.err_final <= cfg.tol)

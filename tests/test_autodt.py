@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 import jaxmm
+from jaxmm.outcomes import OUTCOMES, UNRESOLVED
 from jaxmm.simulate import dt_classes
-from jaxmm.summaries import OUTCOMES, RK4_STABILITY_BOUND, UNRESOLVED
-from jaxmm.sweep import parse_spec
-from jaxmm.sweep.run import run_sweep
-from jaxmm.sweep.store import open_results
+from jaxmm.studies.sweep import parse_spec
+from jaxmm.studies.sweep.run import run_sweep
+from jaxmm.studies.sweep.store import open_results
+from jaxmm.summaries import RK4_STABILITY_BOUND
 
 SPEC = """
 description = "closed-loop stable but stiff gains"

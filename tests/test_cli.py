@@ -23,8 +23,8 @@ import pytest
 
 import jaxmm
 from jaxmm import cli
-from jaxmm.report import write_atomic
-from jaxmm.summaries import OUTCOMES
+from jaxmm.io import write_atomic
+from jaxmm.outcomes import OUTCOMES
 
 T_FINAL = 0.2
 PLATFORM_FIGS = ["platform_xy.png", "platform_l.png", "platform_theta.png", "torques.png"]
@@ -412,6 +412,19 @@ def test_summary_line_words_for_flags():
         "max_kl_norm": 2.0,
         "matrix": "J",
     }
-    line = cli._summary_line(diag, jaxmm.get_system("nhh"))
+    line = cli.simulate.summary_line(diag)
     assert line.startswith("diagnostics: FLAGGED: K_l or J near-singular (first at t = 7.1 s)")
     assert "\n" not in line and "arm" not in line and math.isfinite(float(line.split("||J|| ")[1]))
+
+
+def test_help_imports_no_jax():
+    """``jaxmm --help`` (and each command's) answers without importing JAX, SymPy or matplotlib: it stays fast."""
+    code = ("import sys\nfrom jaxmm.cli import main\n"
+            "for argv in (['--help'], ['simulate', '--help'], ['sweep', '--help'], ['tune', '--help'],\n"
+            "             ['conditions', '--help'], ['report', '--help']):\n"
+            "    assert main(argv) == 0\n"
+            "heavy = [m for m in ('jax', 'sympy', 'matplotlib', 'numpy') if m in sys.modules]\n"
+            "sys.exit(f'imported {heavy}' if heavy else 0)\n")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "(default: 20.0)" in proc.stdout and "(default: 6)" in proc.stdout  # every option shows its default

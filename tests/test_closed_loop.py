@@ -20,7 +20,7 @@ import scipy.linalg
 from scipy.integrate import cumulative_simpson, solve_ivp
 
 import jaxmm
-from jaxmm import diagnostics
+from jaxmm import outcomes
 from jaxmm.paths import Circle
 
 SYSTEMS = ("nhnh", "nhh")
@@ -160,12 +160,12 @@ def test_rk4_fourth_order_on_closed_loop():
     One compiled rollout (dt traced, 8 x 80 steps): the state at T is saved index
     T / (80 dt), so every dt reads its T state from the same compiled code.
     """
-    system, sc = jaxmm.NHH, jaxmm.scenario("nhh")
+    sc = jaxmm.scenario("nhh")
     T, every = 1.6, 80
-    roll = jax.jit(
-        lambda dt: jaxmm.rollout(system, sc.x0, sc.gains, sc.plant, sc.plant, sc.task, dt=dt, n_save=8,
-                                 save_every=every)[0]
-    )  # fmt: skip
+    sim = jaxmm.Simulator("nhh", t_final=T, dt=0.01)
+    field = sim.field(*sim.prepare()[:2])  # the default (generated) right-hand side
+    args = (sc.gains, sc.plant, sc.plant, sc.task)
+    roll = jax.jit(lambda dt: jaxmm.rollout(field, sc.x0, args, dt=dt, n_save=8, save_every=every)[0])
     dts = np.array([0.02, 0.01, 0.005, 0.0025])
     idx = np.rint(T / (every * dts)).astype(int)
     np.testing.assert_allclose(idx * every * dts, T, rtol=1e-14)
@@ -332,7 +332,7 @@ def test_paper_scenario_20s(paper_dynamic, record_property):
     sim, res, sig = paper_dynamic
     d = res.diagnostics
     assert np.all(np.isfinite(res.state)) and np.all(np.isfinite(res.tau))
-    assert not int(d.flags) & diagnostics.NONFINITE
+    assert not int(d.flags) & outcomes.FLAG_NONFINITE
     assert res.t[-1] == pytest.approx(20.0, abs=1e-12)
     l = sig["l"]
     # Independent Frenet l of the platform against y = sqrt2/2.
@@ -349,10 +349,11 @@ def test_paper_scenario_20s(paper_dynamic, record_property):
         # The arm's Frenet errors converge exponentially (K = 100, Lambda = 2I): measured 2.4e-14 and
         # 5.0e-14 at 20 s.
         assert abs(sig["l_m"][-1]) < 1e-6 and abs(sig["theta_m_err"][-1]) < 1e-6
-        assert not int(d.flags) & diagnostics.FRENET_ARM
+        assert not int(d.flags) & outcomes.FLAG_FRENET_ARM
     # Reported, not asserted: the RTR arm (nh,h) may pass sin th3 = 0 with the paper's small K2
     # (measured: SINGULAR from step 7106, min rcond of J 9e-9).
-    record_property("flags", diagnostics.describe(int(d.flags)))
+    record_property("flags", outcomes.describe_flags(int(d.flags)))
     record_property("first_flag_step", int(d.first_flag_step))
-    print(f"{sim.system.name}: flags {diagnostics.describe(int(d.flags))}, first flag step {int(d.first_flag_step)}, "
+    words = outcomes.describe_flags(int(d.flags))
+    print(f"{sim.system.name}: flags {words}, first flag step {int(d.first_flag_step)}, "
           f"min rcond {float(d.min_rcond):.3g}")  # fmt: skip

@@ -15,7 +15,7 @@ import pytest
 import xarray as xr
 
 from jaxmm import NHNH, InputError
-from jaxmm import conditions as C
+from jaxmm.studies import conditions as C
 
 # --- the boundary finder -------------------------------------------------------------
 
@@ -127,10 +127,19 @@ def test_build_spec_box_around_paper_start():
 
 
 def _parser():
+    from jaxmm.cli import conditions as cli_conditions
+
     p = argparse.ArgumentParser(prog="jaxmm")
     sub = p.add_subparsers(dest="command", required=True)
-    C.add_parser(sub)
+    cli_conditions.add_parser(sub)
     return p
+
+
+def _ctx(argv=()):
+    from jaxmm.cli._common import Context
+    from jaxmm.runtime import Settings
+
+    return Context(argv=list(argv), settings=Settings(), quiet=True)
 
 
 @pytest.mark.parametrize(
@@ -147,7 +156,7 @@ def _parser():
 def test_bad_input_rejected_before_compute(argv, tmp_path):
     args = _parser().parse_args(["conditions", *argv, "--out", str(tmp_path / "o")])
     with pytest.raises(InputError, match=r"--(conditions|points|samples|t-final|dt)"):
-        args.func(args)
+        args.func(args, _ctx())
     assert not (tmp_path / "o").exists()
 
 
@@ -156,7 +165,7 @@ def test_bad_input_out_is_file_and_unknown_system(tmp_path):
     f.write_text("x")
     args = _parser().parse_args(["conditions", "--system", "nhnh", "--out", str(f)])
     with pytest.raises(InputError, match="--out"):
-        args.func(args)
+        args.func(args, _ctx())
     with pytest.raises(SystemExit):
         _parser().parse_args(["conditions", "--system", "nhx", "--out", str(tmp_path)])
     with pytest.raises(InputError, match="not a condition"):
@@ -168,7 +177,7 @@ def test_tiny_study_end_to_end_through_cli(tmp_path, capsys):
     argv = ["conditions", "--system", "nhnh", "--conditions", "K2", "--samples", "2", "--points", "3",
             "--t-final", "0.05", "--out", str(out), "-q"]  # fmt: skip
     args = _parser().parse_args(argv)
-    assert args.func(args) == 0
+    assert args.func(args, _ctx(argv)) == 0
     printed = capsys.readouterr().out
     fig, md, js = out / "condition_K2.png", out / "conditions.md", out / "conditions.json"
     for p in (fig, md, js):
@@ -185,7 +194,7 @@ def test_tiny_study_end_to_end_through_cli(tmp_path, capsys):
     assert "K2 > Kmax^2/2" in md.read_text()
     # a second run into the same directory is refused, naming --out
     with pytest.raises(InputError, match="--out"):
-        args.func(args)
+        args.func(args, _ctx(argv))
 
 
 def test_converged_mask_per_subsystem():
@@ -208,5 +217,7 @@ def test_converged_mask_per_subsystem():
 
 
 def test_json_row_cleaning():
-    row = C._clean(dict(a=math.nan, b=[1.0, math.inf, np.float64(2.0)], c={"d": np.int64(3)}, e=np.bool_(True)))
+    from jaxmm.io import json_safe
+
+    row = json_safe(dict(a=math.nan, b=[1.0, math.inf, np.float64(2.0)], c={"d": np.int64(3)}, e=np.bool_(True)))
     assert json.loads(json.dumps(row, allow_nan=False)) == dict(a=None, b=[1.0, None, 2.0], c={"d": 3}, e=True)

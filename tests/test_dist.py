@@ -4,7 +4,7 @@ and as job-array shards merged afterwards, always gives the single-process store
 Costs are compiles (a few seconds each for the kinematic (nh,nh) loop used here) and cluster starts:
 
 - the single-process reference and every in-process run (shards, merges, resumes) share one
-  compiled Simulator (``shared_simulator`` memoises ``jaxmm.sweep.run.make_simulator``, as in
+  compiled Simulator (``shared_simulator`` memoises ``jaxmm.studies.sweep.run.make_simulator``, as in
   test_sweep.py; the store, chunking, shard and merge logic run unchanged);
 - ``--scheduler local:2`` starts its own LocalCluster (two worker processes, each compiling once);
 - the worker-kill and client-interrupt tests share one LocalCluster (``cluster``), whose workers
@@ -33,10 +33,10 @@ import numpy as np
 import pytest
 
 from jaxmm import cli
-from jaxmm.sweep import load_spec
-from jaxmm.sweep import run as sweep_run
-from jaxmm.sweep.shard import describe_missing, parse_shard, shard_chunks, shard_of
-from jaxmm.sweep.store import InputError, SweepStore, open_results
+from jaxmm.studies.sweep import load_spec
+from jaxmm.studies.sweep import run as sweep_run
+from jaxmm.studies.sweep.shard import describe_missing, parse_shard, shard_chunks, shard_of
+from jaxmm.studies.sweep.store import InputError, SweepStore, open_results
 
 # 4 x 3 grid x 10 Monte-Carlo samples = 120 runs in 60 chunks of 2: 400 RK4 steps per rollout,
 # ~50 ms per chunk, so a sweep lasts a few seconds after its compile and a kill lands mid-sweep.
@@ -116,10 +116,10 @@ _SIMULATORS: dict = {}
 def shared_simulator():
     """In-process sweeps of the same spec share one Simulator, hence one compile (workers compile their own)."""
 
-    def shared(spec, dt=None):
+    def shared(spec, dt=None, settings=None, log=None):
         key = (spec.text, dt)
         if key not in _SIMULATORS:
-            _SIMULATORS[key] = _real_make_simulator(spec, dt)
+            _SIMULATORS[key] = _real_make_simulator(spec, dt, settings, log)
         return _SIMULATORS[key]
 
     with pytest.MonkeyPatch.context() as mp:
@@ -175,7 +175,7 @@ def cluster():
     distributed = pytest.importorskip("distributed")
     import dask
 
-    from jaxmm.sweep.dist import worker_env
+    from jaxmm.studies.sweep.dist import worker_env
 
     with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
         lc = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, env=worker_env(),
@@ -276,7 +276,7 @@ def test_client_interrupted_resumes_on_another_scheduler(spec_path, reference, c
 
 def test_workers_without_the_store_return_their_chunks(spec_path, reference, cluster, tmp_path, monkeypatch):
     """No shared filesystem: the workers do not find the client's token, so the client writes every chunk."""
-    from jaxmm.sweep import dist
+    from jaxmm.studies.sweep import dist
 
     lc, client = cluster
     _idle(client)
@@ -439,12 +439,12 @@ def test_device_gpu_without_gpu_is_refused(spec_path, tmp_path, no_compute):
 
 
 def test_worker_env_gives_one_device_and_one_thread():
-    from jaxmm.sweep.dist import worker_env
+    from jaxmm.studies.sweep.dist import worker_env
 
-    env = worker_env("cpu", {"XLA_FLAGS": "--xla_force_host_platform_device_count=8 --xla_dump_to=/tmp/x"})
-    assert env["JAXMM_HOST_DEVICES"] == "1" and env["OMP_NUM_THREADS"] == "1" and env["JAX_PLATFORMS"] == "cpu"
+    env = worker_env("cpu", "--xla_force_host_platform_device_count=8 --xla_dump_to=/tmp/x")
+    assert env["OMP_NUM_THREADS"] == "1" and env["JAX_PLATFORMS"] == "cpu"
     flags = env["XLA_FLAGS"].split()
     assert "--xla_dump_to=/tmp/x" in flags and "--xla_force_host_platform_device_count=1" in flags
     assert not any(f.endswith("=8") for f in flags)
-    assert "JAX_PLATFORMS" not in worker_env("auto", {})
+    assert "JAX_PLATFORMS" not in worker_env("auto", "")
     assert np.all([isinstance(v, str) for v in env.values()])

@@ -1,12 +1,15 @@
-"""The generated closed-form fast path against the autodiff reference (jaxmm.codegen, jaxmm.systems.closed_form).
+"""The generated closed form (the default right-hand side) against the autodiff reference (jaxmm.fastpath,
+jaxmm.fields).
 
 The reference is System.rhs itself (generic Lagrangian reduction, autodiff
-Jacobians, LU solves); the fast path is derived from its jaxpr. They must
-agree to 1e-10 at random states and along 1000-step rollouts, in every
+Jacobians, LU solves); the generated field is derived from its jaxpr. They must
+agree to 1e-12 at random states and along 1000-step rollouts, in every
 system and mode, with an exact model and under model mismatch.
 """
 
 import dataclasses
+import tempfile
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -14,25 +17,31 @@ import numpy as np
 import pytest
 
 import jaxmm
-from jaxmm import codegen
-from jaxmm.codegen import c as C
-from jaxmm.codegen import namespaces
-from jaxmm.codegen import symbolic as S
-from jaxmm.systems import closed_form as cfm
+from jaxmm import fastpath as codegen
+from jaxmm import fields
+from jaxmm.fastpath import c as C
+from jaxmm.fastpath import namespaces
+from jaxmm.fastpath import symbolic as S
+from jaxmm.fastpath.ffi import build_kernels
+from jaxmm.runtime import Settings
 
-HAVE_C = C.probe() is None
-needs_c = pytest.mark.skipif(not HAVE_C, reason=f"no working C compiler: {C.probe()}")
+# Everything in this module is derived from scratch (no closed form read from a user's disk cache).
+SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_fast_")))
+HAVE_C = C.probe(SETTINGS.closed_form_dir) is None
+needs_c = pytest.mark.skipif(not HAVE_C, reason=f"no working C compiler: {C.probe(SETTINGS.closed_form_dir)}")
 BACKENDS = ["xla", pytest.param("c", marks=needs_c)]
+TOL = 1e-12  # the generated form against the reference (relative, with an absolute floor of 1)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def fresh_cache(tmp_path_factory):
-    """Derive everything in this module from scratch (no closed form read from a user's disk cache)."""
-    mp = pytest.MonkeyPatch()
-    mp.setenv("JAXMM_CACHE_DIR", str(tmp_path_factory.mktemp("closed_form_cache")))
-    mp.setattr(cfm, "_CACHE", {})
-    yield
-    mp.undo()
+def _field(S_, mode, example, backend="auto", exact=True, coriolis="christoffel"):
+    x, (g, p, n, t) = example
+    return fields.generated_field(S_, mode=mode, coriolis=coriolis, correction=True, exact_model=exact,
+                                  example=example, backend=backend, settings=SETTINGS)  # fmt: skip
+
+
+def _form(S_, mode, example, exact=True):
+    return fields.closed_form_of(S_, mode=mode, coriolis="christoffel", correction=True, exact_model=exact,
+                                 example=example, settings=SETTINGS)  # fmt: skip
 
 
 def _rel(a, b):
@@ -62,15 +71,15 @@ def test_rhs_matches_reference_at_random_states(name, mode, backend):
     g = dataclasses.replace(g, k2=0.7, K1=13.0)  # not the paper's numbers: no special values
     # xla runs on FAST_JAX (jaxmm.fastmath's sin/cos/atan2), the namespace used on CPU; the plain-jnp and
     # NumPy namespaces run the same source (test_numpy_namespace..., test_closed_form_of_small_functions...).
-    fast = cfm.closed_loop_rhs(S_, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                               example=(S_.paper_state(), g, p, p, task), backend=backend)  # fmt: skip
+    fast = _field(S_, mode, (S_.paper_state(), (g, p, p, task)), backend)
+    assert fast.kind == f"generated ({backend})"
     xs = _random_inputs(S_, 61, seed=sum(map(ord, name + mode)))  # 61: not a whole number of C blocks
     ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task, mode=mode))(xs)
-    got = jax.vmap(lambda x: fast(x, g, p, p, task))(xs)
+    got = jax.vmap(lambda x: fast(x, (g, p, p, task)))(xs)
     errs = jax.tree_util.tree_map(_rel, ref, got)
-    assert max(jax.tree_util.tree_leaves(errs)) < 1e-10, errs
+    assert max(jax.tree_util.tree_leaves(errs)) < TOL, errs
     # the xdot-only variant (RK4's stages 2-4; with C a kernel of its own, whose FMA contractions may differ)
-    assert _rel(jax.vmap(lambda x: fast.rate(x, g, p, p, task))(xs), got[0]) < 1e-13
+    assert _rel(jax.vmap(lambda x: fast.rate(x, (g, p, p, task)))(xs), got[0]) < 1e-13
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -80,16 +89,14 @@ def test_rhs_matches_reference_under_model_mismatch(backend):
     g, task = S_.paper_gains(), S_.paper_task()
     nominal = S_.Params()
     plant = dataclasses.replace(nominal, m_p=13.0, I_w=0.08, a2=0.12)
-    fast = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=False,
-                               example=(S_.paper_state(), g, plant, nominal, task), backend=backend)  # fmt: skip
+    fast = _field(S_, "dynamic", (S_.paper_state(), (g, plant, nominal, task)), backend, exact=False)
     xs = _random_inputs(S_, 32, seed=3)
     ref = jax.vmap(lambda x: S_.rhs(x, g, plant, nominal, task))(xs)
-    got = jax.vmap(lambda x: fast(x, g, plant, nominal, task))(xs)
-    assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(_rel, ref, got))) < 1e-10
+    got = jax.vmap(lambda x: fast(x, (g, plant, nominal, task)))(xs)
+    assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(_rel, ref, got))) < TOL
     # ... and it does read the plant: the exact-model closed form gives a different answer here
-    exact = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
-                                example=(S_.paper_state(), g, nominal, nominal, task), backend=backend)  # fmt: skip
-    wrong = jax.vmap(lambda x: exact(x, g, plant, nominal, task))(xs)
+    exact = _field(S_, "dynamic", (S_.paper_state(), (g, nominal, nominal, task)), backend)
+    wrong = jax.vmap(lambda x: exact(x, (g, plant, nominal, task)))(xs)
     assert _rel(ref[0], wrong[0]) > 1e-3
 
 
@@ -104,28 +111,29 @@ def test_rollout_matches_reference_over_1000_steps(name, mode, backend):
     S_ = jaxmm.get_system(name)
     x0 = np.asarray(S_.paper_state()) + np.random.default_rng(7).normal(0, 0.05, (2, S_.n_x))
     kw = dict(t_final=1.0, dt=1e-3, mode=mode, save_dt=0.1)
-    ref = jaxmm.Simulator(name, **kw).run(x0=x0)
-    fast = jaxmm.Simulator(name, fast=backend, **kw).run(x0=x0)
-    assert fast.system is S_ and jaxmm.Simulator(name, fast=backend, **kw).fast in ("c", "xla")
+    ref = jaxmm.Simulator(name, rhs="reference", **kw).run(x0=x0)
+    sim = jaxmm.Simulator(name, backend=backend, settings=SETTINGS, **kw)
+    fast = sim.run(x0=x0)
+    assert sim.rhs_kind in ("generated (c)", "generated (xla)") and fast.field_kind == sim.rhs_kind
+    assert ref.field_kind == "reference"
     assert ref.state.shape == fast.state.shape == (2, 11, S_.n_x)
-    assert _rel(ref.state, fast.state) < 1e-10
-    assert _rel(ref.tau, fast.tau) < 1e-10
+    assert _rel(ref.state, fast.state) < TOL
+    assert _rel(ref.tau, fast.tau) < TOL
     for key in ("final_error", "peak_error", "max_lam_dt", "outcome"):
-        np.testing.assert_allclose(fast.summary[key], ref.summary[key], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(fast.summary[key], ref.summary[key], rtol=1e-11, atol=1e-12)
 
 
 def test_numpy_namespace_is_a_vectorised_numpy_rhs():
     """The same generated source on NumPy arrays (batch, ) per scalar: equals the JAX closed form."""
     S_ = jaxmm.NHNH
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
-    cf = cfm.derive(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
-                    example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+    cf = _form(S_, "dynamic", (S_.paper_state(), (g, p, p, task)))
     xs = np.asarray(_random_inputs(S_, 16, seed=5))
     xdot_np, info_np = cf(xs, g, p, task, ops=namespaces.NUMPY)
     assert isinstance(xdot_np, np.ndarray) and xdot_np.shape == (16, S_.n_x)
     xdot_ref, info_ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task))(jnp.asarray(xs))
-    assert _rel(xdot_ref, xdot_np) < 1e-10
-    assert _rel(info_ref.stiffness, info_np.stiffness) < 1e-10
+    assert _rel(xdot_ref, xdot_np) < TOL
+    assert _rel(info_ref.stiffness, info_np.stiffness) < TOL
     # one unbatched state (the per-rollout NumPy rhs a scipy loop calls): scalar outputs stay 0-d
     xdot1, info1 = cf(xs[0], g, p, task, ops=namespaces.NUMPY)
     assert xdot1.shape == (S_.n_x,) and info1.lyapunov.shape == ()
@@ -139,13 +147,16 @@ def test_unsupported_primitive_falls_back_to_the_reference_with_a_warning():
     task = dataclasses.replace(S_.paper_task(), platform_path=jaxmm.paths.ParametricCurve(
         fn=lambda s: jnp.stack([s, 0.7 + 0.0 * s]), lo=-5.0, hi=5.0))  # fmt: skip
     with pytest.raises(codegen.Unsupported):
-        cfm.derive(S_, mode="kinematic", coriolis="christoffel", correction=True, exact_model=True,
-                   example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+        _form(S_, "kinematic", (S_.paper_state(), (g, p, p, task)))
     with pytest.warns(UserWarning, match="no closed form"):
-        f = cfm.closed_loop_rhs(S_, mode="kinematic", coriolis="christoffel", correction=True, exact_model=True,
-                                example=(S_.paper_state(), g, p, p, task))  # fmt: skip
+        f = _field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)))
+    assert f.kind.startswith("reference (fallback: no closed form")
     x = S_.paper_state()
-    np.testing.assert_array_equal(f(x, g, p, p, task)[0], S_.rhs(x, g, p, p, task, mode="kinematic")[0])
+    np.testing.assert_array_equal(f(x, (g, p, p, task))[0], S_.rhs(x, g, p, p, task, mode="kinematic")[0])
+    # the Simulator falls back the same way, and says so in its result
+    with pytest.warns(UserWarning, match="no closed form"):
+        res = jaxmm.Simulator("nhnh", t_final=0.02, dt=0.01, mode="kinematic", settings=SETTINGS).run(task=task)
+    assert res.field_kind.startswith("reference (fallback")
 
 
 # --- the code generator on small functions -----------------------------------------------------------------
@@ -159,7 +170,7 @@ def test_closed_form_of_small_functions_matches_jax():
 
     rng = np.random.default_rng(0)
     args = (jnp.asarray(rng.normal(size=3)), jnp.asarray(rng.normal(size=(3, 3))), jnp.asarray(rng.normal(size=3)))
-    cf = codegen.closed_form(fn, *args, name="small", use_cache=False)
+    cf = codegen.closed_form(fn, *args, name="small")
     for seed in range(5):
         r = np.random.default_rng(seed)
         a = (jnp.asarray(r.normal(size=3) * 4), jnp.asarray(r.normal(size=(3, 3))), jnp.asarray(r.normal(size=3)))
@@ -186,26 +197,27 @@ def test_symbolic_solve_against_numpy(n, blocks):
 def test_A_times_solve_folds_to_b():
     """The computed torque fed back through B* tau is folded exactly, not multiplied out."""
     A, b = jnp.eye(3) + 0.1, jnp.ones(3)
-    cf = codegen.closed_form(lambda A, b: A @ jnp.linalg.solve(A, b), A, b, name="fold", use_cache=False)
+    cf = codegen.closed_form(lambda A, b: A @ jnp.linalg.solve(A, b), A, b, name="fold")
     assert cf.n_temporaries == 0 and " / " not in cf.source
     np.testing.assert_array_equal(cf(A, b), b)
 
 
 def test_unknown_primitive_is_reported():
     with pytest.raises(codegen.Unsupported, match="while"):
-        codegen.closed_form(lambda x: jax.lax.while_loop(lambda v: v < 1.0, lambda v: v * 2.0, x), jnp.array(0.1),
-                            use_cache=False)  # fmt: skip
+        codegen.closed_form(lambda x: jax.lax.while_loop(lambda v: v < 1.0, lambda v: v * 2.0, x), jnp.array(0.1))
 
 
-def test_disk_cache_is_used_and_keyed_on_the_function(tmp_path, monkeypatch):
-    monkeypatch.setenv("JAXMM_CACHE_DIR", str(tmp_path))
-    f1 = codegen.closed_form(lambda x: jnp.sin(x) * 2.0, jnp.array(0.3), name="c")
-    files = list((tmp_path / "closed_form").glob("c_*.py"))
-    assert len(files) == 1 and files[0].read_text() == f1.source
-    f2 = codegen.closed_form(lambda x: jnp.sin(x) * 2.0, jnp.array(0.3), name="c")
-    assert f2.source == f1.source and len(list((tmp_path / "closed_form").glob("c_*.py"))) == 1
-    codegen.closed_form(lambda x: jnp.sin(x) * 3.0, jnp.array(0.3), name="c")  # another function: another file
-    assert len(list((tmp_path / "closed_form").glob("c_*.py"))) == 2
+def test_disk_cache_is_used_and_keyed_on_the_function(tmp_path):
+    derived = []
+    f1 = codegen.closed_form(lambda x: jnp.sin(x) * 2.0, jnp.array(0.3), name="c", cache_dir=tmp_path,
+                             on_derive=derived.append)  # fmt: skip
+    files = list(tmp_path.glob("c_*.py"))
+    assert len(files) == 1 and files[0].read_text() == f1.source and derived == ["c"]
+    f2 = codegen.closed_form(lambda x: jnp.sin(x) * 2.0, jnp.array(0.3), name="c", cache_dir=tmp_path,
+                             on_derive=derived.append)  # fmt: skip
+    assert f2.source == f1.source and len(list(tmp_path.glob("c_*.py"))) == 1 and derived == ["c"]  # read, not derived
+    codegen.closed_form(lambda x: jnp.sin(x) * 3.0, jnp.array(0.3), name="c", cache_dir=tmp_path)  # another function
+    assert len(list(tmp_path.glob("c_*.py"))) == 2
 
 
 # --- the C kernels (jaxmm.codegen.c) ------------------------------------------------------------------------
@@ -214,40 +226,39 @@ def test_disk_cache_is_used_and_keyed_on_the_function(tmp_path, monkeypatch):
 def _nhnh_dynamic():
     S_ = jaxmm.NHNH
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
-    cf = cfm.derive(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
-                    example=(S_.paper_state(), g, p, p, task))  # fmt: skip
-    return S_, cf, g, p, task
+    cf = _form(S_, "dynamic", (S_.paper_state(), (g, p, p, task)))
+    return S_, cf, build_kernels(cf, SETTINGS.closed_form_dir), g, p, task
 
 
 @needs_c
 def test_c_kernel_batch_layouts_equal_one_rollout_at_a_time():
     """Batched == a loop of single calls, bit for bit: no batch axis, one, two (vmap of vmap, an argument
     batched on the outer axis only), and batches that do not fill the last block (1, 5)."""
-    S_, cf, g, p, task = _nhnh_dynamic()
+    S_, cf, kern, g, p, task = _nhnh_dynamic()
     xs = _random_inputs(S_, 6, seed=11)
-    single = [cf.ffi(x, g, p, task) for x in xs]
+    single = [kern(x, g, p, task) for x in xs]
     for n in (1, 5, 6):
-        batched = jax.jit(jax.vmap(lambda x: cf.ffi(x, g, p, task)))(xs[:n])
+        batched = jax.jit(jax.vmap(lambda x: kern(x, g, p, task)))(xs[:n])
         for i in range(n):
             for a, b in zip(jax.tree_util.tree_leaves(batched), jax.tree_util.tree_leaves(single[i]), strict=True):
                 np.testing.assert_array_equal(a[i], b)
     # two batch axes: states (2, 3), the gains batched over the outer axis only
     gs = jaxmm.stack([g, dataclasses.replace(g, K2=40.0)])
-    two = jax.vmap(lambda gg, x3: jax.vmap(lambda x: cf.ffi(x, gg, p, task))(x3))(gs, xs.reshape(2, 3, -1))
+    two = jax.vmap(lambda gg, x3: jax.vmap(lambda x: kern(x, gg, p, task))(x3))(gs, xs.reshape(2, 3, -1))
     for i in range(2):
         gi = jax.tree_util.tree_map(lambda a, i=i: a[i], gs)
         for j in range(3):
-            want = cf.ffi(xs[3 * i + j], gi, p, task)
+            want = kern(xs[3 * i + j], gi, p, task)
             np.testing.assert_array_equal(two[0][i, j], want[0])
             np.testing.assert_array_equal(two[1].tau[i, j], want[1].tau)
 
 
 @needs_c
 def test_c_kernel_derivatives_are_those_of_the_closed_form():
-    S_, cf, g, p, task = _nhnh_dynamic()
+    S_, cf, kern, g, p, task = _nhnh_dynamic()
     x = _random_inputs(S_, 1, seed=2)[0]
     jx = lambda x: cf(x, g, p, task, ops=namespaces.FAST_JAX)[0]  # noqa: E731
-    jc = lambda x: cf.ffi(x, g, p, task, first=True)  # noqa: E731
+    jc = lambda x: kern.first(x, g, p, task)  # noqa: E731
     np.testing.assert_allclose(jax.jacfwd(jc)(x), jax.jacfwd(jx)(x), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(jax.grad(lambda x: jc(x).sum())(x), jax.grad(lambda x: jx(x).sum())(x),
                                rtol=1e-12, atol=1e-12)  # fmt: skip
@@ -256,33 +267,31 @@ def test_c_kernel_derivatives_are_those_of_the_closed_form():
 @needs_c
 @pytest.mark.parametrize("name", ["nhnh", "nhh"])
 def test_fused_c_step_is_the_rk4_step_of_its_stages(name):
-    """rhs.step (one C call per RK4 step) == jaxmm.integrate.rk4_step on the C stage kernels, at random
+    """field.step (one C call per RK4 step) == jaxmm.integrate.rk4_step on the C stage kernels, at random
     states, for batches that do not fill a block, with one dt and with a dt per rollout; its JVP is that
     of the RK4 step of the JAX closed form."""
     from jaxmm.integrate import rk4_step
 
     S_ = jaxmm.get_system(name)
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
-    rhs = cfm.closed_loop_rhs(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
-                              example=(S_.paper_state(), g, p, p, task), backend="c")  # fmt: skip
+    args = (g, p, p, task)
+    rhs = _field(S_, "dynamic", (S_.paper_state(), args), "c")
     assert rhs.step is not None
     xs = _random_inputs(S_, 5, seed=3)
     dts = jnp.array([1e-3, 2e-3, 5e-4, 1e-3, 3e-3])
-    staged = lambda x, dt: rk4_step(lambda y: rhs(y, g, p, p, task), x, dt,  # noqa: E731
-                                    lambda y: rhs.rate(y, g, p, p, task))  # fmt: skip
-    fused = jax.jit(jax.vmap(lambda x, dt: rhs.step(x, dt, g, p, p, task)))
+    staged = lambda x, dt: rk4_step(lambda y: rhs(y, args), x, dt, lambda y: rhs.rate(y, args))  # noqa: E731
+    fused = jax.jit(jax.vmap(lambda x, dt: rhs.step(x, dt, args)))
     want = jax.jit(jax.vmap(staged))(xs, dts)
-    for got in (fused(xs, dts), jax.vmap(lambda x, dt: rhs.step(x, dt, g, p, p, task))(xs[:3], dts[:3])):
+    for got in (fused(xs, dts), jax.vmap(lambda x, dt: rhs.step(x, dt, args))(xs[:3], dts[:3])):
         n = len(got[0])
         for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
             assert _rel(a, b[:n]) < 1e-14
-    one_dt = jax.jit(jax.vmap(lambda x: rhs.step(x, 2e-3, g, p, p, task)))(xs)  # dt unbatched (stride 0)
+    one_dt = jax.jit(jax.vmap(lambda x: rhs.step(x, 2e-3, args)))(xs)  # dt unbatched (stride 0)
     np.testing.assert_array_equal(one_dt[0][1], fused(xs, dts)[0][1])
     x = xs[0]
-    cf = cfm.derive(S_, mode="dynamic", coriolis="christoffel", correction=True, exact_model=True,
-                    example=(x, g, p, p, task))  # fmt: skip
+    cf = _form(S_, "dynamic", (x, args))
     jx = lambda x: rk4_step(lambda y: cf(y, g, p, task, ops=namespaces.FAST_JAX), x, 1e-3)[0]  # noqa: E731
-    jc = lambda x: rhs.step(x, 1e-3, g, p, p, task)[0]  # noqa: E731
+    jc = lambda x: rhs.step(x, 1e-3, args)[0]  # noqa: E731
     np.testing.assert_allclose(jax.jacfwd(jc)(x), jax.jacfwd(jx)(x), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(jax.grad(lambda x: jc(x).sum())(x), jax.grad(lambda x: jx(x).sum())(x),
                                rtol=1e-12, atol=1e-12)  # fmt: skip
@@ -291,8 +300,8 @@ def test_fused_c_step_is_the_rk4_step_of_its_stages(name):
 @needs_c
 def test_c_kernel_rejects_wrong_buffers():
     """The handler checks what XLA hands it (a call built by hand with a wrong shape)."""
-    S_, cf, g, p, task = _nhnh_dynamic()
-    target = cf.c_targets()["first"]
+    S_, cf, kern, g, p, task = _nhnh_dynamic()
+    target = kern.targets["first"]
     leaves = [jnp.asarray(v, jnp.float64) for v in jax.tree_util.tree_leaves((S_.paper_state(), g, p, task))]
     leaves[0] = jnp.zeros(10)  # a state of the wrong length
     call = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct((S_.n_x,), jnp.float64))
@@ -300,24 +309,53 @@ def test_c_kernel_rejects_wrong_buffers():
         jax.block_until_ready(call(*leaves))
 
 
-def test_backend_choice_and_a_missing_compiler(monkeypatch):
+def test_backend_choice_and_a_missing_compiler(tmp_path):
     """No working compiler: auto warns once and runs XLA; "c" is refused with the reason; bad names are named."""
-    monkeypatch.setenv("JAXMM_FAST_BACKEND", "fastest")
-    with pytest.raises(ValueError, match="JAXMM_FAST_BACKEND"):
-        cfm.resolve_backend(True, jnp.float64)
-    monkeypatch.setenv("JAXMM_FAST_BACKEND", "xla")
-    assert cfm.resolve_backend(True, jnp.float64) == "xla"
-    monkeypatch.delenv("JAXMM_FAST_BACKEND")
-    assert cfm.resolve_backend("auto", jnp.float32) == "xla"  # float64 only, silently
+    with pytest.raises(jaxmm.InputError, match="JAXMM_FAST_BACKEND"):
+        Settings.from_env({"JAXMM_FAST_BACKEND": "fastest"})
+    assert Settings.from_env({"JAXMM_FAST_BACKEND": "xla"}).backend == "xla"
+    assert fields.resolve_backend("xla", jnp.float64, SETTINGS) == "xla"
+    assert fields.resolve_backend("auto", jnp.float32, SETTINGS) == "xla"  # float64 only, silently
     with pytest.raises(ValueError, match="float64 only"):
-        cfm.resolve_backend("c", jnp.float32)
-    with pytest.raises(jaxmm.InputError, match="fast must be"):
-        jaxmm.Simulator("nhh", t_final=0.1, dt=0.01, fast="gpu")
-    monkeypatch.setattr(C, "_PROBE", [])
-    monkeypatch.setenv("JAXMM_CC", "false")  # a "compiler" that always fails
-    monkeypatch.setattr(cfm, "_WARNED", set())
+        fields.resolve_backend("c", jnp.float32, SETTINGS)
+    with pytest.raises(jaxmm.InputError, match="backend must be"):
+        jaxmm.Simulator("nhh", t_final=0.1, dt=0.01, backend="gpu")
+    with pytest.raises(jaxmm.InputError, match="rhs must be"):
+        jaxmm.Simulator("nhh", t_final=0.1, dt=0.01, rhs="fast")
+    broken = Settings(cache_dir=tmp_path, cc="false")  # a "compiler" that always fails
     with pytest.warns(UserWarning, match="instead of the C kernel"):
-        assert cfm.resolve_backend(True, jnp.float64) == "xla"
+        assert fields.resolve_backend("auto", jnp.float64, broken) == "xla"
     with pytest.raises(ValueError, match="failed"):
-        cfm.resolve_backend("c", jnp.float64)
-    monkeypatch.setattr(C, "_PROBE", [])  # the next test probes the real compiler again
+        fields.resolve_backend("c", jnp.float64, broken)
+    sim = jaxmm.Simulator("nhh", t_final=0.1, dt=0.01, settings=broken)  # warned once already: silent now
+    assert sim.rhs_kind == "generated (xla)"
+
+
+@needs_c
+def test_gradient_through_the_c_field_under_vmap_and_scan_equals_the_xla_form():
+    """Reverse mode through scanned, checkpointed, vmapped C kernels (what tuning does) is that of the XLA form.
+
+    (A jvp rule returning the JAX form's primal once broke this: a shape error under vmap + scan.)
+    """
+    from jaxmm.scenarios import set_gains
+
+    S_ = jaxmm.NHH
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    xs = _random_inputs(S_, 3, seed=4)
+
+    def objective(field):
+        def J(k3, x):
+            gg = set_gains(g, ["gains.k3"], [k3])
+
+            @jax.checkpoint
+            def step(c, _):
+                xdot, info = field(c, (gg, p, p, task))
+                return c + 0.01 * xdot, jnp.sum(jnp.array([1.0, 0.5]) * info.errors**2)
+
+            return jax.lax.scan(step, x, None, length=4)[1].sum()
+
+        return jax.jit(jax.value_and_grad(lambda k: jax.vmap(J, in_axes=(None, 0))(k, xs).sum()))(1.3)
+
+    c_val, c_grad = objective(_field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)), "c"))
+    x_val, x_grad = objective(_field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)), "xla"))
+    assert _rel(c_val, x_val) < 1e-13 and _rel(c_grad, x_grad) < 1e-12 and abs(float(c_grad)) > 1e-3

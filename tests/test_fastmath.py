@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from jax import lax
 from jax.test_util import check_grads
 
-from jaxmm import fastmath as fm
+from jaxmm.fastpath import fastmath as fm
 
 F64, F32 = np.float64, np.float32
 RANGE = {F64: 1e5, F32: 1e4}  # stated argument ranges of sin/cos

@@ -13,6 +13,7 @@ import xarray as xr
 
 from jaxmm.report import maps as M
 from jaxmm.report import render as R
+from jaxmm.systems.theory import bit_texts
 
 OUTCOMES = ["converged", "not converged in time", "diverged", "left Frenet validity", "singular K_l/J",
             "numerically unresolved"]  # fmt: skip
@@ -20,7 +21,7 @@ TAU = {"nhnh": ["tau_R", "tau_L", "tau_1", "tau_w"], "nhh": ["tau_R", "tau_L", "
 
 
 def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
-    """A Dataset laid out like jaxmm.sweep.store.open_results (random metrics, no simulation).
+    """A Dataset laid out like jaxmm.studies.sweep.store.open_results (random metrics, no simulation).
 
     ``grid``: {key: (values, scale)}; ``samples``: {key: values along "sample"}.
     """
@@ -41,6 +42,7 @@ def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
         max_kl_norm=(dims, rng.uniform(1, 4, shape)), min_rcond=(dims, rng.random(shape)),
         min_margin_platform=(dims, rng.random(shape)), min_margin_arm=(dims, rng.random(shape)),
         peak_tau=((*dims, "tau"), rng.uniform(1, 100, (*shape, len(tau)))),
+        conditions_violated=(dims, np.zeros(shape, np.int32)),
     )  # fmt: skip
     coords = {k: np.asarray(v, float) for k, (v, _) in grid.items()}
     coords.update(subsystem=["platform", "arm"], tau=tau)
@@ -53,6 +55,7 @@ def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
                  summary_config=json.dumps(dict(tol=1e-3)), provenance=json.dumps(dict(jaxmm="0", git_revision="x")),
                  complete=1)  # fmt: skip
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
+    ds["conditions_violated"].attrs["condition_texts"] = json.dumps(bit_texts(system))
     for k, (_, scale) in grid.items():
         ds[k].attrs.update(scale=scale, relative=0)
     return ds
@@ -269,15 +272,11 @@ def test_rate_map_draws_the_empirical_kmax_boundary():
 
 def test_relative_axis_boundary_is_a_factor_of_the_baseline():
     ds = synth({"gains.k3": ([0.25, 1.0, 4.0], "list"), "gains.K1": ([0.001, 1.0], "list")})
-    ds["gains.k3"].attrs["relative"] = 1
-    ds["gains.K1"].attrs["relative"] = 1
-    ds.attrs["spec_toml"] = (
-        '[sweep]\nsystem = "nhnh"\n[set]\n"gains.k3" = 2.0\n'
-        '[[axis]]\nkey = "gains.k3"\nvalues = [0.25, 1.0, 4.0]\nrelative = true\n'
-        '[[axis]]\nkey = "gains.K1"\nvalues = [0.001, 1.0]\nrelative = true\n'
-    )
+    # the store records each relative axis's baseline on its coordinate (test_sweep checks it does)
+    ds["gains.k3"].attrs.update(relative=1, baseline=2.0)
+    ds["gains.K1"].attrs.update(relative=1, baseline=100.0)
     base = M.baseline_values(ds)
-    assert base == {"gains.k3": 2.0, "gains.K1": 100.0}  # [set] k3 = 2; K1: the paper's 100
+    assert base == {"gains.k3": 2.0, "gains.K1": 100.0}
     (v, label), = M.axis_boundaries(ds, "gains.k3", math.nan, base)[0]
     assert v == 0.25 and "factor of the baseline 2" in label
     assert M.axis_boundaries(ds, "gains.K1", math.nan, base)[0][0][0] == pytest.approx(0.005)
@@ -320,12 +319,14 @@ samples = 2
 
 @pytest.fixture(scope="module")
 def real_report(tmp_path_factory):
-    from jaxmm.sweep import parse_spec
-    from jaxmm.sweep.run import run_sweep
+    from jaxmm.studies.sweep import parse_spec
+    from jaxmm.studies.sweep.run import run_sweep
 
     out = tmp_path_factory.mktemp("sweep") / "out"
+    from jaxmm.studies.sweep.store import open_results
+
     run_sweep(parse_spec(SPEC, "report_test.toml"), out, progress=False)
-    return out, R.render_report(out)
+    return out, R.render_report(open_results(out), out)
 
 
 VOID = {"meta", "img", "br", "hr", "link", "input", "col", "area", "base", "wbr", "source"}
@@ -402,7 +403,7 @@ def test_real_sweep_report_markdown(real_report):
 
 
 def test_tables_of_the_real_report_agree_with_the_data(real_report):
-    from jaxmm.sweep.store import open_results
+    from jaxmm.studies.sweep.store import open_results
 
     out, _ = real_report
     ds = open_results(out)
@@ -422,16 +423,21 @@ def test_violated_conditions_names_each_broken_sufficient_condition():
     import dataclasses
 
     import jaxmm
-    from jaxmm.report.render import violated_conditions
+    from jaxmm.systems.theory import bit_texts, violated, violation_bits
 
     g = jaxmm.NHNH.paper_gains()  # k3 = 1, K1 = K2 = 100, Lambda = 2 I: all of Theorem 2 holds for Kmax = 3.26
-    assert violated_conditions("nhnh", "dynamic", g, 3.2649191) == []
+    assert violated("nhnh", "dynamic", g, 3.2649191) == []
     bad = dataclasses.replace(g, k3=0.4, K1=0.5, K2=5.0, Lambda=np.diag([0.4, 3.0]))
-    got = violated_conditions("nhnh", "dynamic", bad, 3.2649191)  # Kmax^2/2 = 5.33 > K2 = 5
-    assert got[:3] == ["k3 <= 1/2", "K1 <= 1/2", "Lambda <= I/2"] and got[3].startswith("K2 <= Kmax^2/2")
-    assert violated_conditions("nhnh", "kinematic", bad, 3.26) == ["k3 <= 1/2", "Lambda <= I/2"]  # no K loop
+    got = violated("nhnh", "dynamic", bad, 3.2649191)  # Kmax^2/2 = 5.33 > K2 = 5
+    assert got[:3] == ["k3 > 1/2", "K1 > 1/2", "Lambda > I/2"] and got[3].startswith("K2 > Kmax^2/2 (Kmax^2/2 = 5.33")
+    assert violated("nhnh", "kinematic", bad, 3.26) == ["k3 > 1/2", "Lambda > I/2"]  # no K loop
     h = dataclasses.replace(jaxmm.NHH.paper_gains(), K1=0.3)
-    assert violated_conditions("nhh", "dynamic", h, np.nan) == ["K1 <= 1/2"]
-    assert violated_conditions("nhh", "dynamic", jaxmm.NHH.paper_gains(), np.nan, ck_omitted=True) == [
-        "C_K omitted (Property 1)"
-    ]
+    assert violated("nhh", "dynamic", h, np.nan) == ["K1 > 1/2"]
+    # the per-rollout bitmask the store keeps, for a batch of two gain sets
+    both = jaxmm.stack([g, bad])
+    bits = violation_bits("nhnh", "dynamic", both, np.array([3.2649191, 3.2649191]))
+    assert bits[0] == 0 and [t for i, t in enumerate(bit_texts("nhnh")) if bits[1] & (1 << i)] == [
+        "k3 > 1/2", "K1 > 1/2", "Lambda > I/2", "K2 > Kmax^2/2"]
+    unknown = np.array([np.nan, np.nan])  # Kmax unknown: K2 not judged
+    assert violation_bits("nhnh", "dynamic", both, unknown)[1] == 0b0111
+    assert violation_bits("nhnh", "kinematic", both, np.array([3.3, 3.3]))[1] == 0b0101

@@ -12,7 +12,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import jaxmm
-from jaxmm import diagnostics
+from jaxmm import outcomes
 
 T_FINAL, DT = 0.5, 1e-3
 N_SAVE = 500  # save_dt = dt: every step is saved
@@ -156,15 +156,15 @@ def test_absurd_gain_sets_nonfinite(sim):
     gains = dataclasses.replace(jaxmm.NHH.paper_gains(), K1=1e6)
     res = sim.run(gains=gains)  # no exception: a code
     d = res.diagnostics
-    assert int(d.flags) & diagnostics.NONFINITE
+    assert int(d.flags) & outcomes.FLAG_NONFINITE
     finite = np.isfinite(res.state).all(axis=1) & np.isfinite(res.tau).all(axis=1)
     first_bad = int(np.argmin(finite))
     assert not finite[-1] and 0 < first_bad < 10  # finite at the start, blows up within a few steps
     # Step k folds in the state at its start, saved index k (save_dt = dt), and the torque there:
     # NONFINITE is first raised exactly at the first non-finite saved index; any flag no later.
-    assert int(d.first_step[list(diagnostics.FLAG_NAMES).index(diagnostics.NONFINITE)]) == first_bad
+    assert int(d.first_step[list(outcomes.FLAG_NAMES).index(outcomes.FLAG_NONFINITE)]) == first_bad
     assert 0 <= int(d.first_flag_step) <= first_bad
-    assert "non-finite state or torque" in diagnostics.describe(int(d.flags))
+    assert "non-finite state or torque" in outcomes.describe_flags(int(d.flags))
     # The running maximum ignores NaN: it equals the max over the finite saved torques.
     np.testing.assert_array_equal(d.peak_tau, np.nanmax(np.abs(np.where(finite[:, None], res.tau, np.nan)), axis=0))
 
@@ -176,8 +176,9 @@ def test_nonfinite_blowup_does_not_claim_arm_frenet_loss_on_nhh(sim):
     ``margin > tol`` test counts NaN as a violation, so a blow-up sets every bit.
     """
     res = sim.run(gains=dataclasses.replace(jaxmm.NHH.paper_gains(), K1=1e6))
-    assert int(res.diagnostics.flags) & diagnostics.NONFINITE
-    assert not int(res.diagnostics.flags) & diagnostics.FRENET_ARM, diagnostics.describe(int(res.diagnostics.flags))
+    assert int(res.diagnostics.flags) & outcomes.FLAG_NONFINITE
+    flags = int(res.diagnostics.flags)
+    assert not flags & outcomes.FLAG_FRENET_ARM, outcomes.describe_flags(flags)
 
 
 def pendulum_ik(target, th1, params=None):
@@ -207,7 +208,7 @@ def test_start_near_arm_circle_centre_sets_frenet_arm(sim_nhnh):
     x0[3:6] = pendulum_ik(centre + offset, th1=0.4)
     res = sim_nhnh.run(x0=x0)
     d = res.diagnostics
-    assert int(d.flags) == diagnostics.FRENET_ARM and int(d.first_flag_step) == 0
+    assert int(d.flags) == outcomes.FLAG_FRENET_ARM and int(d.first_flag_step) == 0
     # For the clockwise circle 1 - c l_m = d / R (d: tip-centre distance); the tip starts at rest,
     # so its start is the smallest margin met. IK round-off: measured 2e-16.
     assert float(d.min_margin_arm) == pytest.approx(np.hypot(*offset) / R, abs=1e-12)
@@ -220,14 +221,14 @@ def test_singular_pendulum_start_sets_singular(sim_nhnh):
     # so K_l = (d xi_m / d q_r) G2 has a zero column (psi does not move the tip): rcond exactly 0.
     x0[3:6] = [0.0, 0.0, 0.3]
     d = sim_nhnh.run(x0=x0).diagnostics
-    assert int(d.flags) & diagnostics.SINGULAR and int(d.first_flag_step) == 0
+    assert int(d.flags) & outcomes.FLAG_SINGULAR and int(d.first_flag_step) == 0
     assert float(d.min_rcond) == 0.0
     # Near it (th1 = th2 = 1e-6): rcond ~ 1.6e-7 < singular_tol = 1e-6 flags SINGULAR at step 0,
     # while the state and torque there are still finite (the blow-up comes steps later).
     x0[3:6] = [1e-6, 1e-6, 0.3]
     res = sim_nhnh.run(x0=x0)
     d = res.diagnostics
-    assert int(d.flags) & diagnostics.SINGULAR and int(d.first_flag_step) == 0
+    assert int(d.flags) & outcomes.FLAG_SINGULAR and int(d.first_flag_step) == 0
     assert 0 < float(d.min_rcond) < 1e-6
     assert np.all(np.isfinite(res.state[0])) and np.all(np.isfinite(res.tau[0]))
 

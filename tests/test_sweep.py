@@ -6,7 +6,7 @@ computing tests share a few tiny configurations (t_final 0.3 s, chunks of 2):
 
 - every in-process sweep of (nh,nh), dynamic mode, with the summary settings
   of ``HEADER`` reuses one compiled Simulator (``reuse_compiled_simulators``
-  memoises ``jaxmm.sweep.run.make_simulator``; the store, the chunking and the
+  memoises ``jaxmm.studies.sweep.run.make_simulator``; the store, the chunking and the
   resume logic still run unchanged);
 - the full-trajectory rollouts that re-derive the summaries, the outcome cases,
   the small-dt stiff case and the kinematic converging case compile once each.
@@ -41,10 +41,11 @@ import jaxmm
 from jaxmm import InputError, Simulator, apply_overrides, cli, get_system, scenario, stack
 from jaxmm import summaries as S
 from jaxmm.controllers.frenet_arm import arm_frenet, frenet_arm_control
-from jaxmm.summaries import OUTCOMES, RK4_STABILITY_BOUND
-from jaxmm.sweep import load_spec, parse_spec
-from jaxmm.sweep import run as sweep_run
-from jaxmm.sweep.store import SweepStore, open_results
+from jaxmm.outcomes import OUTCOMES
+from jaxmm.studies.sweep import load_spec, parse_spec
+from jaxmm.studies.sweep import run as sweep_run
+from jaxmm.studies.sweep.store import SweepStore, open_results
+from jaxmm.summaries import RK4_STABILITY_BOUND
 from jaxmm.systems.base import StepInfo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -169,10 +170,11 @@ _real_make_simulator = sweep_run.make_simulator
 _SIMULATORS: dict = {}
 
 
-def _shared_simulator(spec):
-    key = (spec.system, spec.mode, spec.t_final, spec.dt, spec.coriolis, spec.correction, spec.summary, spec.dtype)
+def _shared_simulator(spec, dt=None, settings=None, log=None):
+    key = (spec.system, spec.mode, spec.t_final, spec.dt, dt, spec.coriolis, spec.correction, spec.summary,
+           spec.dtype, spec.rhs)  # fmt: skip
     if key not in _SIMULATORS:
-        _SIMULATORS[key] = _real_make_simulator(spec)
+        _SIMULATORS[key] = _real_make_simulator(spec, dt, settings, log)
     return _SIMULATORS[key]
 
 
@@ -856,7 +858,7 @@ def test_state_blowing_up_in_one_step_is_diverged():
     acc = S.update(acc, 1, 2 * x, _info(2.0), **kw)
     acc = S.update(acc, 2, x * jnp.nan, _info(jnp.nan), **kw)
     out = S.finalize(acc, dt=1e-3, n_steps=2, cfg=cfg)
-    assert int(out["flags"]) & jaxmm.diagnostics.NONFINITE
+    assert int(out["flags"]) & jaxmm.outcomes.FLAG_NONFINITE
     assert OUTCOMES[int(out["outcome"])] == "diverged", OUTCOMES[int(out["outcome"])]
 
 
@@ -943,7 +945,8 @@ def test_chunks_cover_every_run_once(n_runs, chunk):
         def run(self, **batch):
             self.batches.append(batch)
             k2 = np.asarray(batch["gains"].K2)
-            return types.SimpleNamespace(summary={"outcome": k2, "final_error": np.stack([k2, -k2], axis=1)})
+            return types.SimpleNamespace(summary={"outcome": k2, "final_error": np.stack([k2, -k2], axis=1),
+                                                  "max_kl_norm": np.ones_like(k2)})
 
     sim = Recorder()
     got = np.concatenate([sweep_run.run_chunk(spec, sim, i)["outcome"] for i in range(spec.n_chunks)])

@@ -16,7 +16,7 @@ from scipy.linalg import expm, solve_continuous_lyapunov
 from scipy.optimize import minimize_scalar
 
 import jaxmm
-from jaxmm import tune as T
+from jaxmm.studies import tune as T
 
 
 def central_fd(f, th, x0s, h=1e-5):
@@ -87,14 +87,19 @@ def test_tuning_finds_the_closed_form_optimum_of_the_linearised_samson_loop():
 
 
 def parser():
+    from jaxmm.cli import tune as cli_tune
+
     p = argparse.ArgumentParser()
-    T.add_parser(p.add_subparsers(dest="command"))
+    cli_tune.add_parser(p.add_subparsers(dest="command"))
     return p
 
 
 def run(argv):
+    from jaxmm.cli._common import Context
+    from jaxmm.runtime import Settings
+
     args = parser().parse_args(argv)
-    return args.func(args, argv)
+    return args.func(args, Context(argv=list(argv), settings=Settings(), quiet=True))
 
 
 @pytest.mark.parametrize(

@@ -24,8 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from .._pytree import frozen
-
-CORIOLIS_FACTORIZATIONS = ("christoffel", "alternative")
+from ..choices import CORIOLIS_FACTORIZATIONS
 
 
 class Mechanism(Protocol):

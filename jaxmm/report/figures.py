@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from . import write_atomic
+from ..io import write_atomic
 
 PLATFORM_FIGURES = ("platform_xy.png", "platform_l.png", "platform_theta.png", "torques.png")
 FIGURES = {
@@ -212,7 +212,7 @@ def simulate_figures(view: TrajectoryView) -> dict:
 
 
 def save_png(fig, path):
-    """Write ``fig`` as PNG to ``path`` atomically (see :func:`jaxmm.report.write_atomic`)."""
+    """Write ``fig`` as PNG to ``path`` atomically (see :func:`jaxmm.io.write_atomic`)."""
     return write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=DPI))
 
 

@@ -1,6 +1,6 @@
 """Sweep maps: what a finished sweep's Dataset says, as numbers and as figures.
 
-The Dataset is the one :func:`jaxmm.sweep.store.open_results` returns: one
+The Dataset is the one :func:`jaxmm.studies.sweep.store.open_results` returns: one
 dimension per grid axis (named by its override key), ``sample`` for
 Monte-Carlo runs (the sampled keys are coordinates along it), ``subsystem``
 and ``tau`` for the metrics that have them.
@@ -35,18 +35,16 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
+from ..errors import InputError
+from ..keys import parse_key
+from ..outcomes import CONVERGED, OUTCOME_COLORS, OUTCOMES, UNKNOWN_COLOR, UNRESOLVED, outcome_color
+
 SAMPLE = "sample"
 LABEL_DIMS = ("subsystem", "tau")
-CONVERGED = 0
 MAX_FACETS = 6  # small multiples per figure; further values of the facet axis are left out (and said so)
 MAX_ROWS = 40  # rows of per-grid-point tables
 ANNOTATE_CELLS = 64  # heatmaps with at most this many cells print their values
 DPI = 120
-# One colour per outcome class (jaxmm.summaries.OUTCOMES order); codes outside it are drawn black.
-OUTCOME_COLORS = ("#2ca02c", "#ff7f0e", "#d62728", "#9467bd", "#8c564b", "#7f7f7f")
-UNKNOWN_COLOR = "#000000"
-FALLBACK_OUTCOMES = ("converged", "not converged in time", "diverged", "left Frenet validity", "singular K_l/J",
-                     "numerically unresolved")  # fmt: skip
 
 
 # --- dimensions ---------------------------------------------------------------------------
@@ -67,18 +65,19 @@ def sampled_keys(ds) -> list[str]:
 
 
 def is_gain(key: str) -> bool:
-    return key.startswith("gains.")
+    return parse_key(key).group == "gains"
 
 
 def is_initial(key: str) -> bool:
-    return key.startswith(("x0.", "init."))
+    return parse_key(key).group in ("x0", "init")
 
 
 def outcome_names(ds) -> list[str]:
+    """The outcome words the store recorded (its own table: a store written by another version keeps them)."""
     try:
         return list(json.loads(ds.attrs["outcome_names"]))
     except (KeyError, TypeError, ValueError):
-        return list(FALLBACK_OUTCOMES)
+        return list(OUTCOMES)
 
 
 def outcome_label(code: int, names) -> str:
@@ -88,11 +87,7 @@ def outcome_label(code: int, names) -> str:
 def unresolved_code(ds) -> int:
     """Code of the "numerically unresolved" class (RK4 outside its stability region: numbers are not a solution)."""
     names = outcome_names(ds)
-    return names.index("numerically unresolved") if "numerically unresolved" in names else len(FALLBACK_OUTCOMES) - 1
-
-
-def outcome_color(code: int) -> str:
-    return OUTCOME_COLORS[code] if 0 <= code < len(OUTCOME_COLORS) else UNKNOWN_COLOR
+    return names.index(OUTCOMES[UNRESOLVED]) if OUTCOMES[UNRESOLVED] in names else UNRESOLVED
 
 
 def axis_scale(ds, key: str) -> str:
@@ -116,7 +111,11 @@ def use_log(ds, key: str) -> bool:
 
 def key_unit(key: str, system: str = "") -> str:
     """Unit of an override key's value ("" for gains and unknown keys)."""
-    group, _, name = key.partition(".")
+    try:
+        k = parse_key(key)
+    except InputError:
+        return ""
+    group, name = k.group, k.name
     if group == "init":
         return {"l": "m", "s": "m", "theta_err": "rad"}.get(name, "")
     if group == "x0":
@@ -375,18 +374,10 @@ def kmax(ds) -> float:
 
 
 def baseline_values(ds) -> dict:
-    """Baseline values of the relative axes (their factors multiply these); {} where unknown."""
-    keys = [d for d in grid_dims(ds) if is_relative(ds, d)]
-    if not keys or "spec_toml" not in ds.attrs:
-        return {}
-    try:
-        from ..sweep.spec import parse_spec
-
-        spec = parse_spec(ds.attrs["spec_toml"])
-        base = spec.baseline()
-        return {k: spec._baseline_value(base, k) for k in keys}
-    except Exception:  # the boundaries are a courtesy: never fail the report over them
-        return {}
+    """Baseline values of the relative axes (their factors multiply these; the store records each as its
+    coordinate's ``baseline`` attribute); {} where unknown."""
+    dims = [d for d in grid_dims(ds) if is_relative(ds, d) and "baseline" in ds[d].attrs]
+    return {d: float(ds[d].attrs["baseline"]) for d in dims}
 
 
 def boundaries(key: str, system: str, mode: str = "dynamic", k_max: float = math.nan,

@@ -1,6 +1,6 @@
 """The sweep report: figures, ``report.md`` and one self-contained ``report.html`` from a finished sweep.
 
-:func:`render_report` reads ``DIR`` with :func:`jaxmm.sweep.store.open_results`
+:func:`render_report` reads ``DIR`` with :func:`jaxmm.studies.sweep.store.open_results`
 and writes into ``DIR/report/``:
 
 - one PNG per figure (:mod:`jaxmm.report.maps` decides which apply: outcome
@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import write_atomic, write_text_atomic
 from . import maps as M
-from . import write_atomic, write_text_atomic
 
 REPORT_DIR = "report"
 MAX_LINE_PLOTS = 6
@@ -253,7 +253,8 @@ def build(ds) -> Report:
 
     prov = _json(ds.attrs.get("provenance"))
     footer = [(k, str(v)) for k, v in prov.items()]
-    footer += [("precision", str(ds.attrs.get("precision", "?"))), ("dt used", f"{M.fmt(ds.attrs.get('dt_used'))} s"),
+    footer += [("right-hand side", str(ds.attrs.get("rhs", "?"))),
+               ("precision", str(ds.attrs.get("precision", "?"))), ("dt used", f"{M.fmt(ds.attrs.get('dt_used'))} s"),
                ("t_final", f"{M.fmt(ds.attrs.get('t_final'))} s"), ("coriolis", str(ds.attrs.get("coriolis", "?"))),
                ("correction", str(ds.attrs.get("correction", "?"))),
                ("summary config", str(ds.attrs.get("summary_config", "?")))]  # fmt: skip
@@ -264,63 +265,43 @@ def build(ds) -> Report:
 MAX_LYAPUNOV_ROWS = 25
 
 
-def violated_conditions(system: str, mode: str, gains, k_max: float, *, ck_omitted: bool = False) -> list[str]:
-    """The paper's sufficient conditions a gain set violates (Theorem 1 for nhh, Theorem 2 for nhnh).
-
-    ``k_max`` is the run's own sup ||K_l|| along its motion (nhnh). Kinematic
-    mode has no K1/K2 loop, so only k3 and Lambda apply there. ``ck_omitted``:
-    the controller drops C_K under a non-Christoffel factorization, which
-    breaks the skew-symmetry both proofs use (paper Property 1).
-    """
-    out = ["C_K omitted (Property 1)"] if ck_omitted and mode == "dynamic" else []
-    if not float(gains.k3) > 0.5:
-        out.append("k3 <= 1/2")
-    if mode == "dynamic" and not float(gains.K1) > 0.5:
-        out.append("K1 <= 1/2")
-    if system == "nhnh":
-        if not float(np.linalg.eigvalsh(np.asarray(gains.Lambda, float)).min()) > 0.5:
-            out.append("Lambda <= I/2")
-        if mode == "dynamic" and np.isfinite(k_max) and not float(gains.K2) > 0.5 * k_max**2:
-            out.append(f"K2 <= Kmax^2/2 = {M.fmt(0.5 * k_max**2)}")
+def _condition_words(ds, bits: int) -> list[str]:
+    """The texts of the conditions set in ``bits`` (the store's ``conditions_violated``), plus "C_K omitted" where
+    the controller drops C_K under a non-Christoffel factorization, which breaks the skew-symmetry both proofs use
+    (paper Property 1)."""
+    texts = json.loads(ds["conditions_violated"].attrs.get("condition_texts", "[]"))
+    out = [t for i, t in enumerate(texts) if int(bits) & (1 << i)]
+    ck_omitted = str(ds.attrs.get("coriolis")) != "christoffel" and not int(ds.attrs.get("correction", 1))
+    if ck_omitted and str(ds.attrs.get("mode")) == "dynamic":
+        out.insert(0, "C_K omitted (Property 1)")
     return out
 
 
 def lyapunov_increases(ds) -> dict:
     """Where the paper's Lyapunov function (19)/(34)/(39) increased (which gains and starts), and
-    whether that happens only where a sufficient condition is violated."""
-    from ..scenario import apply_overrides
-    from ..sweep.spec import parse_spec
-
+    whether that happens only where a sufficient condition is violated (the store's ``conditions_violated``,
+    K2 judged against each run's own sup ||K_l|| along its motion)."""
     frac = np.asarray(ds["lyapunov_increase_fraction"].values, float).ravel()
     peak = np.asarray(ds["lyapunov_peak_increase"].values, float).ravel()
-    kmax = np.asarray(ds["max_kl_norm"].values, float).ravel()
+    bits = np.asarray(ds["conditions_violated"].values).ravel()
     hit = np.flatnonzero(frac > 0)
     n = frac.size
     if not len(hit):
-        return dict(summary=f"The Lyapunov function never increased (beyond its tolerance) in any of the {n} "
-                    "rollouts.", rows=[], header=[], caption="")  # fmt: skip
-    try:
-        spec = parse_spec(str(ds.attrs["spec_toml"]))
-        base = spec.baseline()
-    except Exception:  # noqa: BLE001 - the report still shows the counts
-        spec = None
-    header = [*spec.dims, "steps with V increasing", "largest increase", "conditions violated"] if spec else []
+        return dict(summary=f"No increase of the Lyapunov function (beyond its tolerance) was observed in any of "
+                    f"the {n} rollouts.", rows=[], header=[], caption="")  # fmt: skip
+    dims = list(ds["lyapunov_increase_fraction"].dims)
+    shape = ds["lyapunov_increase_fraction"].shape
+    header = [*dims, "steps with V increasing", "largest increase", "conditions violated"]
     rows, n_violating = [], 0
     for i in hit:
-        if spec is None:
-            continue
-        ov = spec.overrides(int(i))
-        gains = apply_overrides(base, spec.system, ov).gains
-        ck_omitted = spec.coriolis != "christoffel" and not spec.correction
-        bad = violated_conditions(spec.system, spec.mode, gains, kmax[i], ck_omitted=ck_omitted)
+        bad = _condition_words(ds, bits[i])
         n_violating += bool(bad)
         if len(rows) < MAX_LYAPUNOV_ROWS:
-            pos = np.unravel_index(int(i), spec.shape)
-            coords = [M.fmt(ov.get(d, pos[j])) if d != "sample" else str(pos[j]) for j, d in enumerate(spec.dims)]
+            pos = np.unravel_index(int(i), shape)
+            coords = [M.fmt(ds[d].values[pos[j]]) if d != "sample" else str(pos[j]) for j, d in enumerate(dims)]
             rows.append(coords + [f"{100 * frac[i]:.2g} %", M.fmt(peak[i]), ", ".join(bad) or "none"])
-    only = "yes" if spec is not None and n_violating == len(hit) else ("no" if spec is not None else "unknown")
     summary = (f"The Lyapunov function increased in {len(hit)} of {n} rollouts; {n_violating} of those violate a "
-               f"sufficient condition of the paper. Increases only where a condition is violated: {only}.")  # fmt: skip
+               f"sufficient condition of the paper and {len(hit) - n_violating} satisfy all of them.")  # fmt: skip
     caption = (f"Rollouts whose Lyapunov function increased (first {MAX_LYAPUNOV_ROWS} shown), with the share of "
                "steps where it did, the largest one-step increase, and the conditions their gains violate (K2 "
                "against the run's own sup ||K_l|| along its motion).")  # fmt: skip
@@ -441,15 +422,12 @@ def to_html(rep: Report, png: dict) -> str:
     return "\n".join(out)
 
 
-def render_report(out_dir) -> dict:
-    """Write the report of the finished sweep in ``out_dir`` into ``out_dir/report/``.
+def render_report(ds, out_dir) -> dict:
+    """Write the report of a sweep's results (the Dataset of :func:`jaxmm.studies.sweep.store.open_results`)
+    into ``out_dir/report/``.
 
     Returns ``dict(report_dir, html, markdown, figures=[dict(name, title, path)], skipped=[str])``.
-    Raises :class:`jaxmm.errors.InputError` when ``out_dir`` holds no complete sweep.
     """
-    from ..sweep.store import open_results
-
-    ds = open_results(out_dir)
     rep_dir = Path(out_dir) / REPORT_DIR
     rep_dir.mkdir(parents=True, exist_ok=True)
     rep = build(ds)

@@ -19,11 +19,10 @@ import jax
 import jax.numpy as jnp
 
 from .._pytree import frozen
+from ..choices import MODES
 from ..controllers import computed_torque
 from ..linalg import extreme_singular_values
 from ..models import lagrange
-
-MODES = ("dynamic", "kinematic")
 
 
 @frozen
@@ -121,7 +120,6 @@ class System:
     zeta_names: tuple[str, ...]
     ctrl_names: tuple[str, ...] = ()
     tau_names: tuple[str, ...]
-    gain_conditions: dict[str, str] = {}
 
     # --- layout ---------------------------------------------------------------
     @property

@@ -57,7 +57,6 @@ class _NHH(System):
     zeta_names = ("v", "omega", "th1dot", "th2dot", "th3dot")
     ctrl_names = ("s", "sdot")
     tau_names = ("tau_R", "tau_L", "tau_1", "f_2", "tau_3")
-    gain_conditions = {"k3": "k3 > 1/2", "K1": "K1 > 1/2"}  # Theorem 1
 
     def paper_state(self):
         return jnp.array([0.0, 2.0, 0.75 * jnp.pi, 0.0, 0.6732, -jnp.pi / 3] + [0.0] * 7)

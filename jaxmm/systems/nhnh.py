@@ -50,7 +50,6 @@ class _NHNH(System):
     zeta_names = ("v", "omega", "u1", "u2")
     ctrl_names = ()
     tau_names = ("tau_R", "tau_L", "tau_1", "tau_w")
-    gain_conditions = {"k3": "k3 > 1/2", "K1": "K1 > 1/2", "Lambda": "Lambda > I/2", "K2": "K2 > Kmax^2/2"}
 
     def paper_state(self):
         return jnp.array([0.0, 2.0, 0.75 * jnp.pi, 0.0, 0.5 * jnp.pi, -0.5 * jnp.pi + 0.1, 0.0] + [0.0] * 4)

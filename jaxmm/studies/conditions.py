@@ -25,8 +25,9 @@ of either subsystem (diverged, left Frenet validity, singular, numerically
 unresolved) never count.
 ``criterion="strict"`` accepts only the outcome "converged".
 
-An edge module (it runs sweeps and draws figures); the numerical core never
-imports it.  :func:`add_parser` registers the ``jaxmm conditions`` command.
+A study (it runs sweeps); the numerical core never imports it. ``jaxmm conditions``
+(:mod:`jaxmm.cli.conditions`) runs it and draws its figures (:mod:`jaxmm.report.studies`).
+The conditions themselves are :mod:`jaxmm.systems.theory`'s table.
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -42,15 +42,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import InputError
-from .summaries import CONVERGED, NOT_CONVERGED, OUTCOMES, SUBSYSTEMS
+from ..errors import InputError
+from ..outcomes import CONVERGED, NOT_CONVERGED, outcome_name
+from ..summaries import SUBSYSTEMS
+from ..systems.theory import CONDITIONS, THEOREMS, Condition
 
-# The conditions of each theorem: gain key, bound on the scalar swept (Lambda = value * I).
-CONDITIONS = {"nhh": ("k3", "K1"), "nhnh": ("k3", "K1", "Lambda", "K2")}
-THEOREM = {"nhh": "Theorem 1", "nhnh": "Theorem 2"}
-# The subsystem whose convergence rate a condition governs (index into jaxmm.summaries.SUBSYSTEMS).
-SUBSYSTEM = {"k3": 0, "K1": 0, "Lambda": 1, "K2": 1}
-TEXT = {"k3": "k3 > 1/2", "K1": "K1 > 1/2", "Lambda": "Lambda > I/2", "K2": "K2 > Kmax^2/2"}
 CRITERIA = ("decay", "strict")
 # Stiffness of the (nh,nh) velocity loop per unit of K2 (and, conservatively, K1): |lambda| ~ 19.75 K2.
 STIFFNESS_PER_GAIN = 1975.0 / 100.0
@@ -67,7 +63,7 @@ REGION_HALF_WIDTH = 0.2
 # --- Kmax ----------------------------------------------------------------------------
 def kl_norm(th, params, path):
     """||K_l||_2 at the pendulum pose th = (th1, th2, th3) (K_l does not depend on psi)."""
-    from .controllers import frenet_arm_control
+    from ..controllers import frenet_arm_control
 
     q = jnp.concatenate([jnp.asarray(th), jnp.zeros(1, jnp.asarray(th).dtype)])
     _, _, K_l, _ = frenet_arm_control(q, params, path, jnp.eye(2, dtype=q.dtype))
@@ -178,10 +174,9 @@ def converged_mask(ds, criterion: str = "decay", subsystem: int | None = None) -
 
 
 # --- one study ------------------------------------------------------------------------
-def theoretical_bound(condition: str, kmax: float | None = None) -> float:
-    if condition == "K2":
-        return math.nan if kmax is None or not math.isfinite(kmax) else 0.5 * kmax**2
-    return 0.5
+def theoretical_bound(condition: str, kmax: float | None = None, system: str = "nhnh") -> float:
+    """The bound of ``condition`` (of :mod:`jaxmm.systems.theory`'s table; K2's from ``kmax``)."""
+    return CONDITIONS[system][condition].bound(kmax)
 
 
 def _gain_key(condition):
@@ -189,7 +184,7 @@ def _gain_key(condition):
 
 
 def _paper_start_kmax():
-    from .systems import NHNH
+    from ..systems import NHNH
 
     x0 = NHNH.paper_state()
     return float(kl_norm(x0[3:6], NHNH.Params(), NHNH.paper_task().arm_path))
@@ -209,24 +204,20 @@ def build_spec(system, condition, *, gains, samples, t_final, dt, seed=0, mode="
 
     box = START_BOX[system] if box is None else box
     n = len(gains) * samples
+    c_ = CONDITIONS[system][condition]
     lines = [
-        f'description = "condition study: {TEXT[condition]} ({system}, {THEOREM[system]})"',
+        f'description = "condition study: {c_.text} ({system}, {c_.theorem})"',
         "[sweep]", f'system = "{system}"', f'mode = "{mode}"', f"t_final = {float(t_final)!r}",
         f"dt = {float(dt)!r}", f"chunk_size = {int(chunk_size or min(n, 64))}",
         "[summary]", "tol = 1e-3", "tail_start = 0.5",
         "[[axis]]", f'key = "{_gain_key(condition)}"', f"values = [{', '.join(repr(float(g)) for g in gains)}]",
         "[montecarlo]", f"samples = {int(samples)}", f"seed = {int(seed)}", "[montecarlo.box]",
     ]  # fmt: skip
-    from .paths import frenet
-    from .scenario import scenario
-    from .systems import get_system
+    from ..scenarios import get_value, scenario
 
     base = scenario(system)
-    names = get_system(system).state_names
-    fr = frenet(base.task.platform_path, base.x0[:2], base.x0[2])
-    centre = {"init.l": float(fr.l), "init.theta_err": float(fr.theta), "init.s": float(fr.s)}
     for k, hw in box.items():
-        c = centre[k] if k in centre else float(base.x0[names.index(k.split(".", 1)[1])])
+        c = get_value(base, system, k)  # the paper start's value (init.*: its Frenet coordinates)
         lines.append(f'"{k}" = [{c - hw!r}, {c + hw!r}]')
     return parse_spec("\n".join(lines) + "\n", f"<conditions {system} {condition}>")
 
@@ -254,34 +245,25 @@ class StudyResult:
     elapsed_s: float = 0.0
     out_dir: str = ""
 
+    @property
+    def condition_info(self) -> Condition:
+        return CONDITIONS[self.system][self.condition]
+
     def row(self) -> dict:
         b = self.boundary
         return dict(
-            system=self.system, condition=TEXT[self.condition], gain=self.condition, theoretical_bound=self.bound,
+            system=self.system, condition=self.condition_info.text, gain=self.condition, theoretical_bound=self.bound,
             theoretical_bound_region=self.bound_region, empirical_boundary=b.value, boundary_lower=b.lower,
             uncertainty=b.uncertainty, boundary_found=b.found, boundary_monotone=b.monotone, boundary_note=b.note,
             kmax_region=self.kmax_region, kmax_region_at=self.kmax_region_at, kmax_along=self.kmax_along,
             kmax_along_at=self.kmax_along_at, gains=self.gains.tolist(),
             fraction_converged=self.fraction_converged.tolist(), rate_median=_nan_none(self.rate_median),
-            rate_subsystem=SUBSYSTEMS[SUBSYSTEM[self.condition]],
+            rate_subsystem=SUBSYSTEMS[self.condition_info.subsystem],
             lyapunov_increase_fraction=self.lyapunov_increase_fraction.tolist(),
             increases_only_where_violated=self.increases_only_where_violated, outcome_counts=self.outcome_counts,
             dt=self.dt, t_final=self.t_final, samples=self.samples, elapsed_s=round(self.elapsed_s, 2),
             sweep_dir=self.out_dir,
         )  # fmt: skip
-
-
-def _clean(v):
-    """JSON-safe: non-finite floats become None (recursively)."""
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    if isinstance(v, float | np.floating):
-        return float(v) if math.isfinite(v) else None
-    if isinstance(v, np.integer | np.bool_):
-        return v.item()
-    return v
 
 
 def _nan_none(a):
@@ -290,7 +272,7 @@ def _nan_none(a):
 
 def condition_study(system, condition, out_dir, *, points=7, samples=6, t_final=10.0, dt=None, span=10.0, seed=0,
                     mode="dynamic", criterion="decay", region_half_width=REGION_HALF_WIDTH, region_samples=4096,
-                    progress=False) -> StudyResult:  # fmt: skip
+                    progress=False, settings=None, log=None) -> StudyResult:  # fmt: skip
     """Run one condition study into ``out_dir`` (a new or empty directory) and analyse it.
 
     The gain takes ``points`` log-spaced values from bound/span to bound*span
@@ -300,11 +282,7 @@ def condition_study(system, condition, out_dir, *, points=7, samples=6, t_final=
     from .sweep.run import run_sweep
     from .sweep.store import open_results
 
-    if system not in CONDITIONS:
-        raise InputError(f"--system {system!r}: expected one of {list(CONDITIONS)}")
-    if condition not in CONDITIONS[system]:
-        raise InputError(f"--conditions: {condition!r} is not a condition of {system} ({THEOREM[system]}); "
-                         f"expected some of {list(CONDITIONS[system])}")  # fmt: skip
+    parse_conditions(system, condition)
     if int(points) < 2:
         raise InputError(f"--points must be at least 2, got {points}")
     if int(samples) < 1:
@@ -319,143 +297,65 @@ def condition_study(system, condition, out_dir, *, points=7, samples=6, t_final=
     spec = build_spec(system, condition, gains=gains, samples=int(samples), t_final=t_final, dt=step, seed=seed,
                       mode=mode)  # fmt: skip
     t0 = time.perf_counter()
-    run_sweep(spec, out_dir, progress=progress)
+    run_sweep(spec, out_dir, progress=progress, settings=settings, log=log)
     ds = open_results(out_dir)
     key = _gain_key(condition)
     ds = ds.sortby(key)
     g = np.asarray(ds[key].values, dtype=float)
-    ok = converged_mask(ds, criterion, SUBSYSTEM[condition])  # (gain, sample)
+    sub = CONDITIONS[system][condition].subsystem
+    ok = converged_mask(ds, criterion, sub)  # (gain, sample)
     frac = ok.mean(axis=1)
     boundary = empirical_boundary(g, ok.all(axis=1))
-    rate = np.asarray(ds["rate"].values, dtype=float)[..., SUBSYSTEM[condition]]  # (gain, sample)
+    rate = np.asarray(ds["rate"].values, dtype=float)[..., sub]  # (gain, sample)
     with np.errstate(all="ignore"):
         rate_med = np.array([np.nanmedian(r) if np.isfinite(r).any() else np.nan for r in rate])
     incr = np.asarray(ds["lyapunov_increase_fraction"].values, dtype=float) > 0
     lyap_frac = incr.mean(axis=1)
     res = dict(system=system, condition=condition, gains=g, fraction_converged=frac, rate_median=rate_med)
     if condition == "K2":
-        from .systems import NHNH
+        from ..systems import NHNH
 
         x0 = np.asarray(NHNH.paper_state()[3:6])
         box = np.stack([x0 - region_half_width, x0 + region_half_width], axis=1)
         kr, at = estimate_kmax_region(NHNH.Params(), NHNH.paper_task().arm_path, box, region_samples, seed)
         ka, where = kmax_along(ds)
         res.update(kmax_region=kr, kmax_region_at=[float(x) for x in at], kmax_along=ka, kmax_along_at=where,
-                   bound_region=theoretical_bound("K2", kr))  # fmt: skip
-        bound = theoretical_bound("K2", ka)
+                   bound_region=theoretical_bound("K2", kr, system))  # fmt: skip
+        bound = theoretical_bound("K2", ka, system)
     else:
-        bound = theoretical_bound(condition)
+        bound = theoretical_bound(condition, None, system)
     violated = g <= bound if math.isfinite(bound) else np.zeros_like(g, dtype=bool)
     only = bool(np.all(violated[lyap_frac > 0])) if math.isfinite(bound) else False
     out = np.asarray(ds["outcome"].values)
-    counts = {OUTCOMES[k]: int((out == k).sum()) for k in range(len(OUTCOMES)) if (out == k).any()}
+    counts = {outcome_name(k): int((out == k).sum()) for k in np.unique(out)}
     return StudyResult(bound=bound, boundary=boundary, lyapunov_increase_fraction=lyap_frac,
                        increases_only_where_violated=only, outcome_counts=counts, dt=float(ds.attrs["dt_used"]),
                        t_final=float(t_final), samples=int(samples), elapsed_s=time.perf_counter() - t0,
                        out_dir=str(out_dir), **res)  # fmt: skip
 
 
-# --- output ---------------------------------------------------------------------------
-def plot_study(r: StudyResult, path):
-    """Fraction converged and median rate against the gain (log x), with the bound and the boundary band."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .report import write_atomic
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), constrained_layout=True)
-    ax.semilogx(r.gains, r.fraction_converged, "o-", color="C0", label="fraction converged")
-    ax.set_xlabel(f"{r.condition}" + (" (Lambda = value * I)" if r.condition == "Lambda" else ""))
-    ax.set_ylabel("fraction converged", color="C0")
-    ax.set_ylim(-0.05, 1.05)
-    if math.isfinite(r.bound):
-        ax.axvline(r.bound, color="k", ls="--", label=f"theoretical bound {r.bound:.3g}")
-    if r.bound_region is not None and math.isfinite(r.bound_region) and r.bound_region < 1e3 * max(r.gains):
-        ax.axvline(r.bound_region, color="0.5", ls=":", label=f"bound, Kmax over region {r.bound_region:.3g}")
-    b = r.boundary
-    if b.found:
-        if b.lower is not None:
-            lo, lab = b.lower, f"empirical boundary in ({b.lower:.3g}, {b.value:.3g}]"
-        else:
-            lo, lab = r.gains[0] / 1.5, f"empirical boundary <= {b.value:.3g} (every grid value converges)"
-        ax.axvspan(lo, b.value, color="C2", alpha=0.25, label=lab)
-        ax.axvline(b.value, color="C2")
-    ax2 = ax.twinx()
-    sub = SUBSYSTEMS[SUBSYSTEM[r.condition]]
-    ax2.semilogx(r.gains, r.rate_median, "s-", color="C1", label=f"median {sub} convergence rate")
-    ax2.set_ylabel("convergence rate, 1/s", color="C1")
-    h1, l1 = ax.get_legend_handles_labels()
-    h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
-    ax.set_title(f"{r.system}: {TEXT[r.condition]} ({THEOREM[r.system]}), {r.samples} starts, {r.t_final:g} s")
-    write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
-
-
-def _f(v):
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return "nan" if not math.isfinite(v) else f"{v:.4g}"
-    return str(v)
-
-
-def table_markdown(results) -> str:
-    head = ("| condition | theoretical bound | empirical boundary +- uncertainty | Kmax region (at th1, th2, th3) "
-            "| Kmax along trajectories (at) | Lyapunov increases | only where violated |")  # fmt: skip
-    lines = [head, "|" + "---|" * 7]
-    for r in results:
-        b = r.boundary
-        emp = ("not found" + (f" ({b.note})" if b.note else "")) if not b.found else (
-            f"{b.value:.4g} +- {b.uncertainty:.3g} (in ({b.lower:.4g}, {b.value:.4g}])" if b.lower is not None
-            else f"<= {b.value:.4g} (smallest grid value)")  # fmt: skip
-        if b.found and b.lower is not None and not b.monotone:
-            emp += " non-monotone"
-        kr = (
-            "-"
-            if r.kmax_region is None
-            else f"{r.kmax_region:.4g} at ({', '.join(f'{x:.3f}' for x in r.kmax_region_at)})"
-        )
-        ka = "-" if r.kmax_along is None else f"{r.kmax_along:.4g} at {json.dumps(r.kmax_along_at, default=str)}"
-        bnd = _f(r.bound) + ("" if r.bound_region is None else f" (region: {_f(r.bound_region)})")
-        ly = ", ".join(f"{g:.3g}: {f:.2f}" for g, f in zip(r.gains, r.lyapunov_increase_fraction, strict=True))
-        lines.append(
-            f"| {TEXT[r.condition]} | {bnd} | {emp} | {kr} | {ka} | {ly} | {r.increases_only_where_violated} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-def run_conditions(system, conditions, out, *, samples, points, t_final, dt, progress=True, log=print):
-    """Run every study into ``out/<condition>/``; write figures and the table. Returns the file paths."""
-    from .report import write_text_atomic
+# --- several studies -----------------------------------------------------------------------
+def run_conditions(system, conditions, out, *, samples, points, t_final, dt, progress=True, log=None, settings=None):
+    """Run every study into ``out/sweep_<condition>/`` and write ``out/conditions.json``; returns the results."""
+    from ..io import json_safe, write_json_atomic
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results, files = [], {}
+    say = log or (lambda m: None)
+    results = []
     for c in conditions:
-        log(f"conditions: {system} {TEXT[c]}: {points} gains x {samples} starts, {t_final:g} s ...")
+        text = CONDITIONS[system][c].text
+        say(f"conditions: {system} {text}: {points} gains x {samples} starts, {t_final:g} s ...")
         r = condition_study(system, c, out / f"sweep_{c}", points=points, samples=samples, t_final=t_final, dt=dt,
-                            progress=progress)  # fmt: skip
-        log(f"conditions: {system} {TEXT[c]} done in {r.elapsed_s:.1f} s")
-        fig = out / f"condition_{c}.png"
-        plot_study(r, fig)
-        files[c] = fig
+                            progress=progress, settings=settings, log=log)  # fmt: skip
+        say(f"conditions: {system} {text} done in {r.elapsed_s:.1f} s")
         results.append(r)
-    md = (f"# Empirical boundaries vs sufficient conditions ({system}, {THEOREM[system]})\n\n"
-          "Converged: outcome converged, or not converged in time with the governed subsystem's error decaying "
-          "(settled below tol, or positive tail rate and final error below initial; platform for k3, K1, arm for "
-          "Lambda, K2). "
-          "Lyapunov increases: per gain value, the fraction of rollouts whose Lyapunov function increased at "
-          "some step.\n\n" + table_markdown(results))  # fmt: skip
-    files["markdown"] = write_text_atomic(out / "conditions.md", md) or out / "conditions.md"
-    js = json.dumps([_clean(r.row()) for r in results], indent=2, default=str, allow_nan=False)
-    files["json"] = write_text_atomic(out / "conditions.json", js + "\n") or out / "conditions.json"
-    return results, files
+    write_json_atomic(out / "conditions.json", [json_safe(r.row()) for r in results])
+    return results
 
 
 def parse_conditions(system, text) -> list[str]:
+    """``"k3,K1"`` -> the conditions of ``system`` named (None: all of them); InputError naming a bad one."""
     if system not in CONDITIONS:
         raise InputError(f"--system {system!r}: expected one of {list(CONDITIONS)}")
     if text is None:
@@ -465,51 +365,6 @@ def parse_conditions(system, text) -> list[str]:
         raise InputError("--conditions: give a comma-separated list, e.g. k3,K1")
     for n in names:
         if n not in CONDITIONS[system]:
-            raise InputError(f"--conditions: {n!r} is not a condition of {system} ({THEOREM[system]}); "
+            raise InputError(f"--conditions: {n!r} is not a condition of {system} ({THEOREMS[system]}); "
                              f"expected some of {list(CONDITIONS[system])}")  # fmt: skip
     return list(dict.fromkeys(names))
-
-
-def cmd_conditions(args, argv=None) -> int:
-    conds = parse_conditions(args.system, args.conditions)
-    for flag, v in (("--samples", args.samples), ("--points", args.points)):
-        if v < 1 or (flag == "--points" and v < 2):
-            raise InputError(f"{flag} must be at least {2 if flag == '--points' else 1}, got {v}")
-    for flag, v in (("--t-final", args.t_final), ("--dt", args.dt)):
-        if v is not None and not (v > 0 and math.isfinite(v)):
-            raise InputError(f"{flag} must be a positive finite number of seconds, got {v:g}")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a directory")
-    for c in conds:
-        d = out / f"sweep_{c}"
-        if d.exists() and any(d.iterdir()):
-            raise InputError(f"--out {out}: {d} already holds a study; choose a new directory")
-    quiet = getattr(args, "quiet", False)
-    log = (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))  # noqa: E731
-    _, files = run_conditions(args.system, conds, out, samples=args.samples, points=args.points,
-                              t_final=args.t_final, dt=args.dt, progress=not quiet, log=log)  # fmt: skip
-    for k, p in files.items():
-        print(f"{'figure ' + k if k not in ('markdown', 'json') else 'table (' + k + ')'}: {p}")
-    return 0
-
-
-def add_parser(subparsers):
-    """Register ``jaxmm conditions`` on an argparse subparsers object; returns the parser."""
-    p = subparsers.add_parser(
-        "conditions",
-        help="empirical stability boundaries vs the paper's sufficient gain conditions",
-        description="Sweep each gain across its sufficient-condition bound (Theorem 1: k3, K1; Theorem 2: also "
-        "Lambda, K2 > Kmax^2/2) with Monte-Carlo starts near the paper's, and report the empirical boundary, Kmax "
-        "and the Lyapunov check (figures, conditions.md, conditions.json in DIR).",
-    )
-    p.add_argument("--system", required=True, choices=sorted(CONDITIONS))
-    p.add_argument("--conditions", default=None, metavar="LIST", help="comma-separated, e.g. k3,K1 (default: all)")
-    p.add_argument("--samples", type=int, default=6, metavar="N", help="Monte-Carlo starts per gain value")
-    p.add_argument("--points", type=int, default=7, metavar="M", help="gain values (log-spaced, bound/10..bound*10)")
-    p.add_argument("--t-final", type=float, default=10.0, metavar="T", help="horizon, s")
-    p.add_argument("--dt", type=float, default=None, metavar="DT", help="RK4 step (default: from the largest gain)")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
-    p.set_defaults(func=cmd_conditions)
-    return p

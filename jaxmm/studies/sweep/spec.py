@@ -18,7 +18,7 @@ Format (every key optional unless marked)::
     dtype = "float64"          # or "float32"
     frenet_tol = 0.0           # 1 - c l at or below this counts as leaving Frenet validity
     singular_tol = 1e-6        # rcond of K_l or J below this counts as singular
-    fast = false               # the generated closed-form right-hand side (jaxmm.systems.closed_form)
+    rhs = "generated"          # the generated closed form (default), or "reference": the autodiff rhs
 
     [summary]                  # jaxmm.summaries.SummaryConfig fields
     tol = 1e-3
@@ -54,16 +54,17 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
-from ..models.lagrange import CORIOLIS_FACTORIZATIONS
-from ..scenario import SCENARIOS, Scenario, apply_overrides, scenario
-from ..simulate import stack
-from ..summaries import SummaryConfig
-from ..systems import MODES, SYSTEMS, get_system
+from ...errors import InputError
+from ...fields import RHS_CHOICES
+from ...models.lagrange import CORIOLIS_FACTORIZATIONS
+from ...scenarios import SCENARIOS, Scenario, apply_overrides, get_value, scenario
+from ...simulate import stack
+from ...summaries import SummaryConfig
+from ...systems import MODES, SYSTEMS, get_system
 
 TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
 SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
-              "frenet_tol", "singular_tol", "dt_max", "dt_safety", "fast"}  # fmt: skip
+              "frenet_tol", "singular_tol", "dt_max", "dt_safety", "rhs"}  # fmt: skip
 AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
 MC_KEYS = {"samples", "seed", "box"}
 SAMPLE_DIM = "sample"
@@ -111,7 +112,7 @@ class SweepSpec:
     dtype: str = "float64"
     frenet_tol: float = 0.0
     singular_tol: float = 1e-6
-    fast: bool = False
+    rhs: str = "generated"
     summary: SummaryConfig = SummaryConfig()
     fixed: dict = dataclasses.field(default_factory=dict)
     axes: tuple = ()
@@ -155,25 +156,14 @@ class SweepSpec:
         return apply_overrides(scenario(self.system, self.scenario), self.system, self.fixed)
 
     def _baseline_value(self, base: Scenario, key: str) -> float:
-        group, _, name = key.partition(".")
-        sys_ = get_system(self.system)
-        if group == "x0":
-            return float(base.x0[sys_.state_names.index(name)])
-        if group == "gains":
-            if name.startswith("Lambda_"):
-                i = int(name[-1]) - 1
-                return float(base.gains.Lambda[i, i])
-            if np.ndim(getattr(base.gains, name, 0.0)) != 0:
-                raise InputError(
-                    f"{self._where()}axis {key!r}: relative = true needs a scalar key; {key} is a matrix "
-                    "(use gains.Lambda_1 / gains.Lambda_2, or give absolute values)"
-                )
-            return float(np.asarray(getattr(base.gains, name)))
-        if group in ("plant", "params"):
-            return float(getattr(base.plant, name))
-        if group == "nominal":
-            return float(getattr(base.nominal, name))
-        raise InputError(f"{self._where()}axis {key!r}: relative = true needs a gain, state or parameter key")
+        """The baseline value a relative axis's factors multiply (InputError naming the axis otherwise)."""
+        try:
+            if key.startswith("init."):
+                raise InputError("a Frenet coordinate of the start has no baseline to multiply")
+            return get_value(base, self.system, key)
+        except InputError as exc:
+            raise InputError(f"relative = true needs a scalar gain, state or "
+                             f"parameter key ({exc})") from None  # fmt: skip
 
     def overrides(self, index: int, _cache=None) -> dict[str, float]:
         """Absolute override values of run ``index`` (flat, C order over ``dims``)."""
@@ -308,11 +298,15 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         kw["chunk_size"] = _number(where, "[sweep] chunk_size", sw["chunk_size"], positive=True, integer=True)
     if "coriolis" in sw:
         kw["coriolis"] = _choice(where, "[sweep] coriolis", sw["coriolis"], CORIOLIS_FACTORIZATIONS)
-    for key in ("correction", "fast"):
-        if key in sw:
-            if not isinstance(sw[key], bool):
-                _err(where, f"[sweep] {key} must be true or false, got {sw[key]!r}")
-            kw[key] = sw[key]
+    if "fast" in sw:
+        _err(where, "[sweep] fast: the generated right-hand side is now the default; remove the key "
+             "(rhs = \"reference\" selects the autodiff reference)")
+    if "correction" in sw:
+        if not isinstance(sw["correction"], bool):
+            _err(where, f"[sweep] correction must be true or false, got {sw['correction']!r}")
+        kw["correction"] = sw["correction"]
+    if "rhs" in sw:
+        kw["rhs"] = _choice(where, "[sweep] rhs", sw["rhs"], RHS_CHOICES)
     if "frenet_tol" in sw:
         kw["frenet_tol"] = float(_number(where, "[sweep] frenet_tol", sw["frenet_tol"]))
     if "singular_tol" in sw:

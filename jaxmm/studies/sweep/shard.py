@@ -9,7 +9,7 @@ the grid; dealing them out keeps the shards' run times alike.
 
 from __future__ import annotations
 
-from ..errors import InputError
+from ...errors import InputError
 
 
 def parse_shard(text: str) -> tuple[int, int]:

@@ -32,11 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..provenance import provenance
-from ..report import write_text_atomic as atomic_write
-from ..summaries import OUTCOMES, SUBSYSTEMS
-from ..systems import get_system
+from ...errors import InputError
+from ...io import provenance
+from ...io import write_text_atomic as atomic_write
+from ...outcomes import OUTCOMES, flag_attrs, outcome_attrs
+from ...summaries import METRICS, SUBSYSTEMS
+from ...systems import get_system
+from ...systems.theory import bit_texts
 from .shard import describe_missing
 from .spec import SAMPLE_DIM, SweepSpec, parse_spec
 
@@ -47,32 +49,37 @@ COMPLETE = "COMPLETE"
 SHARDS = "SHARDS"
 RUN_DIM = "run"
 
-# Trailing dimensions of the per-rollout metrics (jaxmm.summaries.finalize keys).
-METRIC_DIMS = {
-    "initial_error": ("subsystem",), "final_error": ("subsystem",), "peak_error": ("subsystem",),
-    "settling_time": ("subsystem",), "rate": ("subsystem",), "peak_tau": ("tau",),
-}  # fmt: skip
+# What the store holds per rollout: the summaries' metrics (jaxmm.summaries.METRICS), the step each ran at and the
+# sufficient gain conditions each violates (jaxmm.studies.sweep.run.run_chunk): name -> (trailing dims, integer?,
+# attributes). Everything the report reads is here or in the attributes.
+VARIABLES = {name: (m.dims, m.integer, dict(units=m.units, long_name=m.long_name)) for name, m in METRICS.items()}
+VARIABLES["dt"] = ((), False, dict(units="s", long_name="RK4 step the rollout ran at"))
+VARIABLES["conditions_violated"] = ((), True, dict(units="1", long_name="sufficient gain conditions violated "
+                                                   "(bitmask; K2 against the run's own sup ||K_l||)"))  # fmt: skip
+METRIC_DIMS = {name: v[0] for name, v in VARIABLES.items()}
 
 
 class SweepStore:
     """A sweep's output directory (see the module docstring)."""
 
-    def __init__(self, out_dir, spec: SweepSpec):
+    def __init__(self, out_dir, spec: SweepSpec, rhs_kind: str | None = None):
         self.dir = Path(out_dir)
         self.spec = spec
         self.zarr_path = self.dir / ZARR
+        self.rhs_kind = rhs_kind  # what computes the chunks ("generated (c)", ...), for the store's attributes
 
     # --- creation ------------------------------------------------------------------
     @classmethod
     def create_or_resume(cls, out_dir, spec: SweepSpec, *, resume: bool, dt_used: float, join: bool = False,
-                         device: str | None = None) -> SweepStore:  # fmt: skip
+                         device: str | None = None, rhs_kind: str | None = None) -> SweepStore:  # fmt: skip
         """Create DIR's store for ``spec``, or reopen it.
 
         An existing store of the same spec is reopened with ``resume`` (its
         finished chunks are kept) or ``join`` (a job-array shard joining the
         store another shard created); without either it is refused, as is a
         store of another spec. ``device`` describes where the chunks are
-        computed, for the provenance (default: this process's device).
+        computed, for the provenance (default: this process's device); ``rhs_kind`` what
+        evaluates the right-hand side (``Simulator.rhs_kind``).
         """
         out = Path(out_dir)
         if out.exists() and not out.is_dir():
@@ -81,8 +88,8 @@ class SweepStore:
         if not (out / SPEC).exists():
             if out.exists() and any(out.iterdir()):
                 raise InputError(no_sweep)
-            if cls._create(out, spec, dt_used, device):
-                return cls(out, spec)
+            if cls._create(out, spec, dt_used, device, rhs_kind):
+                return cls(out, spec, rhs_kind)
             if not (out / SPEC).exists():  # lost the race, to something that is not a sweep
                 raise InputError(no_sweep)
             join = True  # lost the race to another process creating this same store (shards starting together)
@@ -90,13 +97,13 @@ class SweepStore:
             raise InputError(f"--out {out}: already holds a sweep; pass --resume to continue it, or choose another")
         if (out / SPEC).read_text() != spec.text:
             raise InputError(f"--out {out}: holds a different sweep (its spec.toml differs from {spec.path})")
-        store = cls(out, spec)
+        store = cls(out, spec, rhs_kind)
         if not store.zarr_path.exists():
             store._init_zarr(dt_used, device)
         return store
 
     @classmethod
-    def _create(cls, out: Path, spec: SweepSpec, dt_used: float, device: str | None) -> bool:
+    def _create(cls, out: Path, spec: SweepSpec, dt_used: float, device: str | None, rhs_kind: str | None) -> bool:
         """Build the skeleton (chunks/, the zarr arrays, spec.toml) beside ``out`` and rename it onto ``out``.
 
         Returns False when another process got there first (``out`` no longer
@@ -106,7 +113,7 @@ class SweepStore:
         out.absolute().parent.mkdir(parents=True, exist_ok=True)
         tmp = out.absolute().parent / f".{out.name}.creating-{uuid.uuid4().hex[:12]}"
         try:
-            cls._build(tmp, spec, dt_used, device)
+            cls._build(tmp, spec, dt_used, device, rhs_kind)
             os.rename(tmp, out)  # atomic; replaces an empty directory, fails on a non-empty one
             return True
         except OSError as exc:
@@ -116,14 +123,14 @@ class SweepStore:
                 raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-        cls._build(out, spec, dt_used, device)
+        cls._build(out, spec, dt_used, device, rhs_kind)
         return True
 
     @classmethod
-    def _build(cls, d: Path, spec: SweepSpec, dt_used: float, device: str | None):
+    def _build(cls, d: Path, spec: SweepSpec, dt_used: float, device: str | None, rhs_kind: str | None):
         d.mkdir(parents=True, exist_ok=True)
         (d / CHUNKS).mkdir(exist_ok=True)
-        cls(d, spec)._init_zarr(dt_used, device)
+        cls(d, spec, rhs_kind)._init_zarr(dt_used, device)
         atomic_write(d / SPEC, spec.text)  # last: marks the directory as this sweep's
 
     @classmethod
@@ -141,11 +148,11 @@ class SweepStore:
         n, dtype = self.spec.n_runs, np.dtype(self.spec.dtype)
         sizes = {"subsystem": len(SUBSYSTEMS), "tau": len(system.tau_names)}
         data = {}
-        for name in _metric_names():
-            trailing = METRIC_DIMS.get(name, ())
-            kind = np.int32 if name in ("outcome", "flags") else dtype
-            fill = -1 if kind is np.int32 else np.nan
-            data[name] = ((RUN_DIM, *trailing), np.full((n, *[sizes[d] for d in trailing]), fill, kind))
+        for name, (trailing, integer, attrs) in VARIABLES.items():
+            kind = np.int32 if integer else dtype
+            fill = -1 if integer else np.nan
+            data[name] = ((RUN_DIM, *trailing), np.full((n, *[sizes[d] for d in trailing]), fill, kind),
+                          dict(attrs, **_flag_attrs(name, system.name)))  # fmt: skip
         ds = xr.Dataset(data)  # label coordinates (subsystem, tau names) are added by open_results
         ds.attrs.update(self.attrs(dt_used, device))
         enc = {k: {"chunks": (self.spec.chunk_size, *ds[k].shape[1:])} for k in ds.data_vars}
@@ -157,7 +164,7 @@ class SweepStore:
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
-            fast_backend=_fast_backend(s),
+            rhs=self.rhs_kind or s.rhs,
             summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance(device)),
         )  # fmt: skip
 
@@ -228,9 +235,21 @@ def incomplete_message(store: SweepStore) -> str:
 
 
 def _metric_names():
-    return ("initial_error", "final_error", "peak_error", "settling_time", "rate", "outcome", "flags",
-            "lyapunov_increase_fraction", "lyapunov_peak_increase", "lyapunov0", "max_lam_dt", "max_kl_norm",
-            "min_rcond", "min_margin_platform", "min_margin_arm", "peak_tau", "dt")  # fmt: skip
+    return tuple(VARIABLES)
+
+
+def _flag_attrs(name: str, system: str) -> dict:
+    """CF-style attributes of the coded variables (what each value or bit means)."""
+    if name == "outcome":
+        return outcome_attrs()
+    if name == "flags":
+        return flag_attrs()
+    if name == "conditions_violated":
+        texts = bit_texts(system)
+        return dict(flag_masks=[1 << i for i in range(len(texts))], flag_meanings=" ".join(
+            t.replace(" ", "").replace(">", "_gt_").replace("/", "_over_").replace("^", "_pow_") for t in texts),
+            condition_texts=json.dumps(texts))  # fmt: skip
+    return {}
 
 
 def open_results(out_dir, *, allow_incomplete: bool = False):
@@ -267,16 +286,10 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
     for key, vals in samples.items():
         coords[key] = (SAMPLE_DIM, vals)
     ds = xr.Dataset(data, coords=coords, attrs=dict(flat.attrs, complete=int(store.is_complete())))
+    base = spec.baseline() if any(a.relative for a in spec.axes) else None
     for a in spec.axes:
-        ds[a.key].attrs.update(scale=a.scale, relative=int(a.relative))
+        ds[a.key].attrs.update(scale=a.scale, relative=int(a.relative), key=a.key)
+        if a.relative:  # the value its factors multiply (the report draws boundaries in factors of it)
+            ds[a.key].attrs["baseline"] = spec._baseline_value(base, a.key)
     return ds
 
-
-def _fast_backend(spec: SweepSpec) -> str:
-    """Which right-hand side the chunks are computed with: "reference", or the fast path's backend here
-    ("c" or "xla", jaxmm.systems.closed_form.resolve_backend; Dask workers resolve it the same way)."""
-    if not spec.fast:
-        return "reference"
-    from ..systems.closed_form import resolve_backend
-
-    return resolve_backend(True, spec.dtype)

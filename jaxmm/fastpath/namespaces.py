@@ -1,7 +1,7 @@
 """Array namespaces the generated code runs on (the ``_m`` argument of a generated function).
 
 - :data:`JAX`: jax.numpy (XLA's sin/cos/atan2, which on CPU are scalar libm calls per element);
-- :data:`FAST_JAX`: jax.numpy with :mod:`jaxmm.fastmath`'s polynomial sin, cos and atan2 (within
+- :data:`FAST_JAX`: jax.numpy with :mod:`jaxmm.fastpath.fastmath`'s polynomial sin, cos and atan2 (within
   2-3 ulp of libm, see that module; they vectorise and fuse with the code around them);
 - :data:`NUMPY`: NumPy, for a vectorised NumPy right-hand side (a baseline and a cross-check).
 """
@@ -12,15 +12,15 @@ import types
 
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
-from .. import fastmath
+from . import fastmath
 
 _NAMES = ("sin", "cos", "tan", "exp", "log", "tanh", "abs", "sign", "floor", "arccos", "arcsin", "arctan",
           "arctan2", "maximum", "minimum", "where", "logical_and", "logical_or", "logical_not", "isfinite",
           "sqrt", "power")  # fmt: skip
 
-JAX = types.SimpleNamespace(**{n: getattr(jnp, n) for n in _NAMES}, fmod=lax.rem, nan=np.nan, inf=np.inf)
+# fmod is C fmod (lax.rem's sign convention); jnp.fmod also takes a Python float against a float32 array
+JAX = types.SimpleNamespace(**{n: getattr(jnp, n) for n in _NAMES}, fmod=jnp.fmod, nan=np.nan, inf=np.inf)
 
 FAST_JAX = types.SimpleNamespace(**vars(JAX))
 FAST_JAX.sin, FAST_JAX.cos, FAST_JAX.arctan2 = fastmath.sin, fastmath.cos, fastmath.atan2

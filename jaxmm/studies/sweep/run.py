@@ -5,9 +5,13 @@ from __future__ import annotations
 import sys
 import time
 
+import jax
 import numpy as np
 
-from ..simulate import Simulator
+from ...outcomes import UNRESOLVED
+from ...runtime import Settings
+from ...simulate import Simulator, dt_classes
+from ...systems.theory import violation_bits
 from .shard import shard_chunks
 from .spec import SweepSpec
 from .store import SweepStore
@@ -17,17 +21,27 @@ from .store import SweepStore
 AUTO_REFINEMENTS = 3
 
 
-def make_simulator(spec: SweepSpec, dt: float | None = None) -> Simulator:
+def make_simulator(spec: SweepSpec, dt: float | None = None, settings: Settings | None = None, log=None) -> Simulator:
     """The summaries-only simulator of a sweep (no trajectory is kept); ``dt`` overrides spec.dt."""
     dt = dt if dt is not None else (spec.dt_max if spec.dt == "auto" else spec.dt)
+    settings = settings or Settings()
     return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=None,
                      coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
                      frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype,
-                     fast=spec.fast, shard=False)  # fmt: skip
+                     rhs=spec.rhs, backend=settings.backend, shard=False, settings=settings, log=log)  # fmt: skip
+
+
+def prepare_fields(spec: SweepSpec, sim: Simulator):
+    """Build ``sim``'s vector field for the sweep's runs now (derivation and C build happen here, once, before
+    any chunk is traced on a device thread). Returns what computes them (the field's kind)."""
+    args, in_axes, _ = sim.prepare(**spec.batch(np.arange(min(2, spec.n_runs))))
+    return sim.field(args, in_axes).kind
 
 
 def run_chunk(spec: SweepSpec, sim: Simulator, i: int, auto_sims: dict | None = None) -> dict:
-    """Metrics of chunk ``i`` (numpy arrays with a leading run axis).
+    """Metrics of chunk ``i`` (numpy arrays with a leading run axis): the summaries, the step each run used
+    (``dt``) and the sufficient conditions its gains violate (``conditions_violated``,
+    :func:`jaxmm.systems.theory.violation_bits`, K2 judged against the run's own sup ||K_l||).
 
     The last chunk is padded to ``chunk_size`` (repeating its last run) so
     every chunk reuses one compiled batch shape; the padding is dropped.
@@ -36,44 +50,52 @@ def run_chunk(spec: SweepSpec, sim: Simulator, i: int, auto_sims: dict | None = 
     """
     sl = spec.chunk_slice(i)
     idx = np.arange(sl.start, sl.stop)
+    batch = spec.batch(idx)
     if spec.dt == "auto":
-        return _run_auto(spec, sim, idx, {} if auto_sims is None else auto_sims)
-    padded = np.concatenate([idx, np.full(spec.chunk_size - len(idx), idx[-1])])
-    res = sim.run(**spec.batch(padded))
-    out = {k: v[: len(idx)] for k, v in res.summary.items()}
-    out["dt"] = np.full(len(idx), sim.dt)
+        out = _run_auto(spec, sim, batch, {} if auto_sims is None else auto_sims)
+    else:
+        rows = np.concatenate([np.arange(len(idx)), np.full(spec.chunk_size - len(idx), len(idx) - 1)])
+        res = sim.run(**_take(batch, rows))
+        out = {k: v[: len(idx)] for k, v in res.summary.items()}
+        out["dt"] = np.full(len(idx), sim.dt)
+    out["conditions_violated"] = violation_bits(spec.system, spec.mode, batch["gains"], out["max_kl_norm"])
     return out
 
 
-def _padded_run(sim: Simulator, spec: SweepSpec, idx) -> dict:
-    """Run ``idx`` padded to the next power of two (few compiled shapes), padding dropped."""
-    n = 1 << max(0, int(np.ceil(np.log2(len(idx)))))
-    padded = np.concatenate([idx, np.full(n - len(idx), idx[-1])])
-    res = sim.run(**spec.batch(padded))
-    return {k: v[: len(idx)] for k, v in res.summary.items()}
+def _take(batch: dict, rows) -> dict:
+    """The runs ``rows`` of a batch of Simulator.run arguments (the task is shared, not batched)."""
+    take = lambda tree: jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], tree)  # noqa: E731
+    return {k: (v if k == "task" else take(v)) for k, v in batch.items()}
 
 
-def _run_auto(spec: SweepSpec, sim: Simulator, idx, sims: dict) -> dict:
+def _padded_run(sim: Simulator, batch: dict, rows) -> dict:
+    """Run ``rows`` of ``batch`` padded to the next power of two (few compiled shapes), padding dropped."""
+    n = 1 << max(0, int(np.ceil(np.log2(len(rows)))))
+    padded = np.concatenate([rows, np.full(n - len(rows), rows[-1])])
+    res = sim.run(**_take(batch, padded))
+    return {k: v[: len(rows)] for k, v in res.summary.items()}
+
+
+def _run_auto(spec: SweepSpec, sim: Simulator, batch: dict, sims: dict) -> dict:
     """dt = "auto": group the chunk's rollouts by the step class their initial stiffness needs,
     run each group at its step, then rerun the ones still numerically unresolved along the
     motion at half the step (at most AUTO_REFINEMENTS times)."""
-    from ..simulate import dt_classes
-    from ..summaries import UNRESOLVED
 
     def sim_for(k):
         if k not in sims:
-            sims[k] = make_simulator(spec, dt=spec.dt_max / 2**k)
+            sims[k] = make_simulator(spec, dt=spec.dt_max / 2**k, settings=sim.settings, log=sim.log)
         return sims[k]
 
-    k = dt_classes(sim.stiffness(**spec.batch(idx)), spec.dt_max, spec.dt_safety)
-    out, todo = {}, np.arange(len(idx))
+    n = len(batch["x0"])
+    k = dt_classes(sim.stiffness(**batch), spec.dt_max, spec.dt_safety)
+    out, todo = {}, np.arange(n)
     for attempt in range(AUTO_REFINEMENTS + 1):
         for kk in np.unique(k[todo]):
             rows = todo[k[todo] == kk]
-            res = _padded_run(sim_for(int(kk)), spec, idx[rows])
+            res = _padded_run(sim_for(int(kk)), batch, rows)
             res["dt"] = np.full(len(rows), sim_for(int(kk)).dt)
             for name, v in res.items():
-                out.setdefault(name, np.empty((len(idx), *v.shape[1:]), v.dtype))[rows] = v
+                out.setdefault(name, np.empty((n, *v.shape[1:]), v.dtype))[rows] = v
         todo = np.flatnonzero(out["outcome"] == UNRESOLVED)
         if attempt == AUTO_REFINEMENTS or not len(todo):
             break
@@ -131,21 +153,25 @@ def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo):
 
 
 def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool = True,
-              shard: tuple[int, int] | None = None) -> SweepStore:  # fmt: skip
+              shard: tuple[int, int] | None = None, settings: Settings | None = None,
+              log=None) -> SweepStore:  # fmt: skip
     """Run every chunk not yet in the store, then mark the store complete.
 
     Chunks are written as they finish; an interruption loses at most the
     chunk in flight, and ``resume=True`` continues with the same results.
 
-    ``shard=(I, N)`` runs only shard I's chunks (:mod:`jaxmm.sweep.shard`) of a
+    ``shard=(I, N)`` runs only shard I's chunks (:mod:`jaxmm.studies.sweep.shard`) of a
     job array: it joins the store another shard created (no ``resume``
     needed), skips its chunks already there, and leaves marking the store
     complete to :func:`merge_sweep`, run once every shard has finished.
+    ``settings`` (a :class:`jaxmm.Settings`) and ``log`` (progress messages) go to the Simulator.
     """
     from tqdm import tqdm
 
-    sim = make_simulator(spec)
-    store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, join=shard is not None)
+    sim = make_simulator(spec, settings=settings, log=log)
+    kind = prepare_fields(spec, sim)
+    store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, join=shard is not None,
+                                        rhs_kind=kind)  # fmt: skip
     mine = range(spec.n_chunks) if shard is None else shard_chunks(spec.n_chunks, *shard)
     if shard is not None:
         store.record_shards(shard[1])
@@ -174,7 +200,7 @@ def merge_sweep(out_dir) -> SweepStore:
     """Check that every chunk of the sweep in ``out_dir`` is there, then mark it complete.
 
     The step after a job array's shards. Raises
-    :class:`~jaxmm.sweep.store.IncompleteError` naming the missing chunks and
+    :class:`~jaxmm.studies.sweep.store.IncompleteError` naming the missing chunks and
     the shards they belong to; merging a complete store changes nothing.
     """
     store = SweepStore.open(out_dir)

@@ -29,7 +29,7 @@ class Unsupported(NotImplementedError):
     """A primitive (or use of one) the symbolic evaluator cannot express in closed form."""
 
 
-# --- opaque functions (printed by jaxmm.codegen.emit) -------------------------------------------------
+# --- opaque functions (printed by jaxmm.fastpath.emit) -------------------------------------------------
 
 
 def _num(a):
@@ -122,6 +122,10 @@ Fmod = _op("Fmod", math.fmod, "C fmod (lax.rem): the sign of the dividend.")
 Atan2, Atan = _op("Atan2", math.atan2), _op("Atan", math.atan)
 Acos, Asin = _op("Acos", math.acos), _op("Asin", math.asin)
 Floor = _op("Floor", math.floor)
+# Opaque, not sympy.sqrt: SymPy's Pow(Add, 1/2) asks its assumption system whether the base is real or positive,
+# which for these expressions took most of a derivation (measured: 55 of 63 s for the (nh,nh) dynamic loop);
+# opaque, the generated code also takes the square roots the traced function takes.
+Sqrt = _op("Sqrt", lambda a: math.sqrt(a) if a >= 0 else math.nan)
 IsFinite = _predicate("IsFinite", math.isfinite)
 
 
@@ -226,7 +230,7 @@ def cholesky(A: np.ndarray) -> np.ndarray:
     L = np.full((n, n), sp.Integer(0), dtype=object)
     for j in range(n):
         s = A[j, j] - sum(L[j, k] ** 2 for k in range(j))
-        L[j, j] = sp.sqrt(s)
+        L[j, j] = Sqrt(s)
         inv = 1 / L[j, j]
         for i in range(j + 1, n):
             L[i, j] = (A[i, j] - sum(L[i, k] * L[j, k] for k in range(j))) * inv
@@ -432,8 +436,8 @@ RULES = {
     "exp": _unary(sp.exp),
     "log": _unary(sp.log),
     "tanh": _unary(sp.tanh),
-    "sqrt": _unary(sp.sqrt),
-    "rsqrt": _unary(lambda a: 1 / sp.sqrt(a)),
+    "sqrt": _unary(Sqrt),
+    "rsqrt": _unary(lambda a: 1 / Sqrt(a)),
     "abs": _unary(Abs),
     "sign": _unary(Sign),
     "floor": _unary(Floor),

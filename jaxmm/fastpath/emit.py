@@ -1,7 +1,7 @@
 """SymPy expressions -> straight-line Python source over an array namespace.
 
 The emitted function takes the namespace first (``_m``: see
-:mod:`jaxmm.codegen.namespaces`) and then one scalar argument per input
+:mod:`jaxmm.fastpath.namespaces`) and then one scalar argument per input
 element; it returns one scalar per output element. Run on JAX values it
 traces to a flat elementwise graph (so XLA fuses it into a few loops over
 the batch); run on NumPy arrays of shape (batch,) it is a vectorised NumPy
@@ -18,8 +18,8 @@ from . import symbolic as S
 
 _FUNCS = {
     sp.sin: "sin", sp.cos: "cos", sp.tan: "tan", sp.exp: "exp", sp.log: "log", sp.tanh: "tanh",
-    S.Abs: "abs", S.Sign: "sign", S.Floor: "floor", S.Acos: "arccos", S.Asin: "arcsin", S.Atan: "arctan",
-    S.Atan2: "arctan2", S.Fmod: "fmod", S.Max: "maximum", S.Min: "minimum", S.Select: "where",
+    S.Abs: "abs", S.Sqrt: "sqrt", S.Sign: "sign", S.Floor: "floor", S.Acos: "arccos", S.Asin: "arcsin",
+    S.Atan: "arctan", S.Atan2: "arctan2", S.Fmod: "fmod", S.Max: "maximum", S.Min: "minimum", S.Select: "where",
     S.And: "logical_and", S.Or: "logical_or", S.Not: "logical_not", S.IsFinite: "isfinite",
 }  # fmt: skip
 _CMP = {S.Lt: "<", S.Le: "<=", S.Gt: ">", S.Ge: ">=", S.Eq: "==", S.Ne: "!="}
@@ -102,7 +102,7 @@ class Printer:
             return mag if p > 0 else f"(1.0 / {mag})"
         return self._power(b, self(ex))
 
-    # The three spellings a printer for another language overrides (jaxmm.codegen.c.CPrinter).
+    # The three spellings a printer for another language overrides (jaxmm.fastpath.c.CPrinter).
     def _ipow(self, b: str, n: int) -> str:  # b ** n for an integer n >= 2
         return f"{b} ** {n}"
 

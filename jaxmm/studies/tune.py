@@ -1,8 +1,8 @@
 """Gain tuning by gradient descent through differentiable closed-loop rollouts.
 
-The numerical core (:class:`RolloutObjective`, :func:`tune`, :func:`grid_search`,
-:func:`validate`) is plotting-free; :func:`add_parser` / :func:`cmd_tune` are
-the CLI edge (``jaxmm tune``), which writes ``DIR/tune.json`` and PNG figures.
+:class:`RolloutObjective`, :func:`tune`, :func:`grid_search` and :func:`validate`
+compute; ``jaxmm tune`` (:mod:`jaxmm.cli.tune`) writes ``DIR/tune.json`` and the
+figures (:mod:`jaxmm.report.studies`).
 
 The objective is a pure function of the log of the tuned gains (named by
 their override keys, ``"gains.k3"``, ``"gains.K2"``, ``"gains.Lambda_1"``),
@@ -19,67 +19,46 @@ with e = StepInfo.errors = (platform ||(l, theta~)||, arm error norm).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
-import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import InputError
-from .integrate import rk4_step
-from .scenario import scenario
-from .systems import MODES, SYSTEMS, get_system
+from ..errors import InputError
+from ..fields import build_field
+from ..integrate import rk4_step
+from ..keys import parse_key
+from ..outcomes import outcome_name
+from ..runtime import Settings
+from ..scenarios import get_value, scenario, set_gains
+from ..simulate import Simulator, same_values
+from ..systems import MODES, get_system
 
 OBJECTIVES = ("ise", "ise_torque")
-TUNE_FILE = "tune.json"
-_LAMBDA = {"Lambda_1": 0, "Lambda_2": 1}
 
 
 # --- gain parameterisation ----------------------------------------------------------------
 def check_keys(system, keys) -> tuple[str, ...]:
-    """Validate tuned-gain override keys for ``system``; returns them as a tuple (InputError naming a bad one)."""
+    """Validate tuned-gain override keys for ``system`` (scalar gains, or one diagonal entry of Lambda);
+    returns them as a tuple (InputError naming a bad one)."""
     system = get_system(system)
-    gains = system.paper_gains()
-    scalar = [f.name for f in dataclasses.fields(gains) if np.ndim(getattr(gains, f.name)) == 0]
-    allowed = [f"gains.{n}" for n in scalar] + ([f"gains.{n}" for n in _LAMBDA] if hasattr(gains, "Lambda") else [])
+    base = scenario(system)
     keys = tuple(k.strip() for k in keys)
     if not keys:
         raise InputError("--gains: expected at least one gain key, e.g. gains.k3,gains.K2")
     for k in keys:
-        if k not in allowed:
-            raise InputError(f"unknown gain key {k!r} for system {system.name}; expected one of {allowed}")
+        try:
+            if parse_key(k).group != "gains":
+                raise InputError("not a gain key")
+            get_value(base, system, k)
+        except InputError as e:
+            raise InputError(f"--gains: {k!r} is not a tunable gain of system {system.name} ({e})") from None
     if len(set(keys)) != len(keys):
         raise InputError(f"--gains: repeated key in {list(keys)}")
     return keys
-
-
-def get_gain(gains, key):
-    name = key.split(".", 1)[1]
-    if name in _LAMBDA:
-        i = _LAMBDA[name]
-        return gains.Lambda[i, i]
-    return getattr(gains, name)
-
-
-def set_gains(gains, keys, values):
-    """A copy of ``gains`` with the gains named by ``keys`` set to ``values`` (traceable)."""
-    changes, lam = {}, None
-    for k, v in zip(keys, values, strict=True):
-        name = k.split(".", 1)[1]
-        if name in _LAMBDA:
-            lam = jnp.asarray(gains.Lambda if lam is None else lam)
-            i = _LAMBDA[name]
-            lam = lam.at[i, i].set(v)
-            changes["Lambda"] = lam
-        else:
-            changes[name] = v
-    return dataclasses.replace(gains, **changes)
 
 
 # --- the differentiable objective ---------------------------------------------------------
@@ -100,6 +79,8 @@ class RolloutObjective:
         the weight (1 + a t).
       block: steps per checkpointed block (default ~sqrt(n_steps)).
       base: a Scenario supplying the untuned gains, plant, nominal and task (default: paper).
+      rhs, backend, settings: the right-hand side (default: the generated closed form; gradients
+        through its C kernel are those of its generated JAX form), as for :class:`jaxmm.Simulator`.
 
     Memory. The rollout is a scan over ``n_blocks`` blocks, each a
     ``jax.checkpoint``-ed inner scan of ``block`` steps. Reverse mode stores
@@ -112,7 +93,8 @@ class RolloutObjective:
     """
 
     def __init__(self, system, keys, *, mode="kinematic", t_final=10.0, dt=0.01, objective="ise", tau_max=10.0,
-                 torque_weight=1.0, error_weights=(1.0, 1.0), time_weight=0.0, block=None, base=None):  # fmt: skip
+                 torque_weight=1.0, error_weights=(1.0, 1.0), time_weight=0.0, block=None, base=None,
+                 rhs="generated", backend="auto", settings=None, log=None):  # fmt: skip
         self.system = get_system(system)
         self.keys = check_keys(self.system, keys)
         if mode not in MODES:
@@ -133,11 +115,19 @@ class RolloutObjective:
         self.block = int(block) if block else _block_len(self.n_steps)
         self.n_blocks = -(-self.n_steps // self.block)
         self.base = base if base is not None else scenario(self.system)
+        self.rhs, self.backend, self.settings = rhs, backend, settings or Settings()
+        sc = self.base
+        dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+        cast = lambda t: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), t)  # noqa: E731
+        self.field = build_field(self.system, rhs, mode=mode, coriolis="christoffel", correction=True,
+                                 exact_model=same_values(sc.plant, sc.nominal),
+                                 example=cast((sc.x0, (sc.gains, sc.plant, sc.nominal, sc.task))),
+                                 backend=backend, settings=self.settings, log=log)  # fmt: skip
 
     # parameterisation
     def log_gains0(self):
         """log of the base scenario's values of the tuned gains."""
-        return jnp.log(jnp.array([float(get_gain(self.base.gains, k)) for k in self.keys]))
+        return jnp.log(jnp.array([get_value(self.base, self.system, k) for k in self.keys]))
 
     def gains(self, log_gains):
         return set_gains(self.base.gains, self.keys, jnp.exp(jnp.asarray(log_gains)))
@@ -161,7 +151,7 @@ class RolloutObjective:
         n = sys_.n_x
 
         def f(z):  # z = (x, t, J): state, time, accumulated cost
-            xdot, info = sys_.rhs(z[:n], g, sc.plant, sc.nominal, sc.task, mode=mode)
+            xdot, info = self.field(z[:n], (g, sc.plant, sc.nominal, sc.task))
             one = jnp.ones((1,), z.dtype)
             return jnp.concatenate([xdot, one, self._integrand(z[n], info)[None]]), info
 
@@ -283,18 +273,15 @@ def validate(obj: RolloutObjective, gain_sets: dict, x0s, *, save_dt=None):
     mean/max final error, settling time and peak torque over the batch (and
     outcome counts); ``traces[name]`` = (t, errors (K, n_t, 2)).
     """
-    from .simulate import Simulator
-    from .summaries import OUTCOMES
-
-    sim = Simulator(obj.system, t_final=obj.t_final, dt=obj.dt, mode=obj.mode,
-                    save_dt=save_dt or obj.t_final / 200)  # fmt: skip
+    sim = Simulator(obj.system, t_final=obj.t_final, dt=obj.dt, mode=obj.mode, save_dt=save_dt or obj.t_final / 200,
+                    rhs=obj.rhs, backend=obj.backend, settings=obj.settings, log=None)  # fmt: skip
     sc = obj.base
     f_obj = jax.jit(obj)
 
     @jax.jit
     def errs(xs, g):
         def one(x):
-            return obj.system.rhs(x, g, sc.plant, sc.nominal, sc.task, mode=obj.mode)[1].errors
+            return obj.field(x, (g, sc.plant, sc.nominal, sc.task))[1].errors
 
         return jax.vmap(jax.vmap(one))(xs)
 
@@ -312,142 +299,7 @@ def validate(obj: RolloutObjective, gain_sets: dict, x0s, *, save_dt=None):
             settling_time_mean=np.mean(s["settling_time"], axis=0).tolist(),
             settling_time_max=np.max(s["settling_time"], axis=0).tolist(),
             peak_tau_max=np.max(s["peak_tau"], axis=0).tolist(),
-            outcomes={OUTCOMES[int(c)] if int(c) < len(OUTCOMES) else str(int(c)): int(np.sum(codes == c))
-                      for c in np.unique(codes)},
+            outcomes={outcome_name(c): int(np.sum(codes == c)) for c in np.unique(codes)},
         )  # fmt: skip
         traces[name] = (res.t, np.asarray(errs(jnp.asarray(res.state), g)))
     return table, traces
-
-
-# --- CLI edge --------------------------------------------------------------------------------
-def _number(kind):
-    def conv(s):
-        try:
-            return kind(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {s!r}") from None
-
-    return conv
-
-
-def add_parser(subparsers):
-    """Register ``jaxmm tune`` on an argparse subparsers object; returns the parser."""
-    p = subparsers.add_parser(
-        "tune", help="tune gains by gradient descent through differentiable rollouts",
-        description="Tune gains (Adam in log space) through differentiable RK4 rollouts; compare with a grid "
-                    "and validate on held-out initial conditions. Writes DIR/tune.json and PNG figures.",
-    )  # fmt: skip
-    p.add_argument("--system", required=True, choices=sorted(SYSTEMS))
-    p.add_argument("--mode", default="kinematic", choices=list(MODES))
-    p.add_argument("--gains", required=True, help="comma-separated gain keys, e.g. gains.k3,gains.K2")
-    p.add_argument("--objective", default="ise", choices=list(OBJECTIVES))
-    p.add_argument("--tau-max", type=_number(float), default=10.0)
-    p.add_argument("--torque-weight", type=_number(float), default=1.0)
-    p.add_argument("--iters", type=_number(int), default=30)
-    p.add_argument("--lr", type=_number(float), default=0.1)
-    p.add_argument("--t-final", type=_number(float), default=10.0)
-    p.add_argument("--dt", type=_number(float), default=0.01)
-    p.add_argument("--n-init", type=_number(int), default=4)
-    p.add_argument("--spread", type=_number(float), default=0.1, help="std of the q perturbation of x0")
-    p.add_argument("--seed", type=_number(int), default=0)
-    p.add_argument("--grid", type=_number(int), default=5, help="grid points per gain (over base/10..base*10)")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_tune)
-    return p
-
-
-def _check_args(args):
-    if args.iters <= 0:
-        raise InputError(f"--iters must be a positive integer, got {args.iters}")
-    for name in ("lr", "dt", "t_final"):
-        val = getattr(args, name)
-        if not (math.isfinite(val) and val > 0):
-            raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {val}")
-    if args.n_init <= 0:
-        raise InputError(f"--n-init must be a positive integer, got {args.n_init}")
-    if args.grid < 2:
-        raise InputError(f"--grid must be an integer >= 2, got {args.grid}")
-    if not (math.isfinite(args.tau_max) and args.tau_max >= 0):
-        raise InputError(f"--tau-max must be a non-negative number, got {args.tau_max}")
-    if not (math.isfinite(args.spread) and args.spread >= 0):
-        raise InputError(f"--spread must be a non-negative number, got {args.spread}")
-
-
-def _figures(out: Path, res: TuneResult, traces: dict):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths = []
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.semilogy(res.history, marker=".")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("objective J")
-    ax.set_title("gradient-descent objective history")
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    paths.append(out / "objective_history.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    colors = {"paper": "C0", "tuned": "C1", "grid_best": "C2"}
-    for name, (t, e) in traces.items():
-        for j, ax in enumerate(axes):
-            for k in range(e.shape[0]):
-                ax.semilogy(t, np.maximum(e[k, :, j], 1e-16), color=colors.get(name, "k"), alpha=0.6,
-                            label=name if k == 0 else None)  # fmt: skip
-    for j, ax in enumerate(axes):
-        ax.set_xlabel("t [s]")
-        ax.set_title(("platform ||(l, theta~)||", "arm error norm")[j])
-        ax.grid(True, alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
-    paths.append(out / "validation_errors.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
-    return paths
-
-
-def cmd_tune(args, argv=None) -> int:
-    """Handler of ``jaxmm tune``: validate, tune, grid, validate, write DIR/tune.json and figures."""
-    _check_args(args)
-    keys = check_keys(args.system, args.gains.split(","))
-    obj = RolloutObjective(
-        args.system, keys, mode=args.mode, t_final=args.t_final, dt=args.dt, objective=args.objective,
-        tau_max=args.tau_max, torque_weight=args.torque_weight,
-    )  # fmt: skip
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    x_train = initial_states(obj.system, args.n_init, args.seed, args.spread).astype(dtype)
-    x_val = initial_states(obj.system, args.n_init, args.seed + 1_000_003, args.spread).astype(dtype)
-    print(f"jaxmm: tuning {list(keys)} ({args.iters} iterations) ...", file=sys.stderr, flush=True)
-    res = tune(obj, x_train, iters=args.iters, lr=args.lr)
-    print(f"jaxmm: grid {args.grid}^{len(keys)} ...", file=sys.stderr, flush=True)
-    grid = grid_search(obj, x_train, n=args.grid)
-    print("jaxmm: validation rollouts ...", file=sys.stderr, flush=True)
-    sets = {"paper": res.initial, "tuned": res.tuned, "grid_best": grid["best"]}
-    table, traces = validate(obj, sets, x_val)
-    figs = _figures(out, res, traces)
-    record = dict(
-        command=["jaxmm", *(argv if argv is not None else sys.argv[1:])],
-        system=obj.system.name, mode=obj.mode, keys=list(keys), objective=obj.objective, tau_max=obj.tau_max,
-        torque_weight=obj.torque_weight, t_final=obj.t_final, dt=obj.dt, n_steps=obj.n_steps,
-        checkpoint_block=obj.block, n_init=args.n_init, seed=args.seed, validation_seed=args.seed + 1_000_003,
-        spread=args.spread, iters=args.iters, lr=args.lr, history=res.history.tolist(),
-        grad_norms=res.grad_norms.tolist(), log_gains=res.log_gains.tolist(), initial_gains=res.initial,
-        tuned_gains=res.tuned, skipped_iterations=res.skipped, tune_seconds=res.seconds,
-        grid=dict(values={k: v.tolist() for k, v in grid["values"].items()}, objective=grid["objective"].tolist(),
-                  best=grid["best"], best_objective=grid["best_objective"]),
-        validation=table, figures=[p.name for p in figs],
-    )  # fmt: skip
-    tmp = out / (TUNE_FILE + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2, allow_nan=True))
-    tmp.replace(out / TUNE_FILE)
-    print(f"wrote {out / TUNE_FILE}")
-    for p in figs:
-        print(f"wrote {p}")
-    print(f"J: {res.history[0]:.6g} (paper) -> {min(res.history):.6g} (tuned); grid best {grid['best_objective']:.6g}")
-    return 0

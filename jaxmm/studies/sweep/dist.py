@@ -17,7 +17,7 @@ Who does what:
   later chunk: a chunk task costs its rollouts, not a compile.
 - Writes: a worker that sees the store writes its chunk's data and then its
   marker itself, exactly as a local run does (different chunks are different
-  zarr chunk files, see :mod:`jaxmm.sweep.store`). That needs a filesystem
+  zarr chunk files, see :mod:`jaxmm.studies.sweep.store`). That needs a filesystem
   shared by the client and the workers (NFS, Lustre, GPFS: the usual case on
   a cluster) and is what happens there; the results then never pass through
   the client. A worker that does not see the store (the client's token file
@@ -51,11 +51,10 @@ import time
 import uuid
 from pathlib import Path
 
-from ..errors import InputError
-from ..provenance import device_description
-from ..report import write_text_atomic
+from ...errors import InputError
+from ...io import device_description, write_text_atomic
+from ...runtime import Settings, select_device, set_x64
 from . import run as _run
-from .device import select_device
 from .spec import SweepSpec, parse_spec
 from .store import SweepStore
 
@@ -94,22 +93,20 @@ def parse_scheduler(text: str) -> tuple[str, int | str]:
                      "or a scheduler file (scheduler.json)")  # fmt: skip
 
 
-def worker_env(device: str = "auto", environ=None) -> dict[str, str]:
+def worker_env(device: str = "auto", xla_flags: str = "") -> dict[str, str]:
     """Environment variables for jaxmm's Dask worker processes (applied by LocalCluster here; on a
     cluster, export them in the job script, e.g. dask-jobqueue's ``job_script_prologue``).
 
-    One XLA host device (``JAXMM_HOST_DEVICES=1`` and the matching XLA flag,
-    replacing any device count in ``environ``'s XLA_FLAGS): a worker runs one
-    chunk at a time, and the machine's cores go to the other workers. One
-    thread for XLA's Eigen kernels and for BLAS/OpenMP, for the same reason.
-    No GPU memory preallocation, so several workers can share a GPU; with
+    One XLA host device (the XLA flag, replacing any device count in ``xla_flags``, the
+    client's XLA_FLAGS): a worker runs one chunk at a time, and the machine's cores go to
+    the other workers. One thread for XLA's Eigen kernels and for BLAS/OpenMP, for the same
+    reason. No GPU memory preallocation, so several workers can share a GPU; with
     ``device="cpu"``, JAX_PLATFORMS=cpu keeps workers off a GPU altogether.
     """
-    environ = os.environ if environ is None else environ
     ours = ("--xla_force_host_platform_device_count=1", "--xla_cpu_multi_thread_eigen=false")
-    keep = [f for f in environ.get("XLA_FLAGS", "").split() if not f.startswith(tuple(o.split("=")[0] for o in ours))]
+    keep = [f for f in xla_flags.split() if not f.startswith(tuple(o.split("=")[0] for o in ours))]
     flags = [*keep, *ours]
-    env = dict(JAXMM_HOST_DEVICES="1", XLA_FLAGS=" ".join(flags), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+    env = dict(XLA_FLAGS=" ".join(flags), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
                OPENBLAS_NUM_THREADS="1", XLA_PYTHON_CLIENT_PREALLOCATE="false")  # fmt: skip
     if device == "cpu":
         env["JAX_PLATFORMS"] = "cpu"
@@ -125,7 +122,7 @@ def _import_distributed():
 
 
 @contextlib.contextmanager
-def connect(scheduler: str, device: str = "auto"):
+def connect(scheduler: str, device: str = "auto", xla_flags: str = ""):
     """A ``distributed.Client`` for ``--scheduler`` (starting and closing a LocalCluster for ``local:N``)."""
     distributed = _import_distributed()
     kind, where = parse_scheduler(scheduler)
@@ -135,7 +132,7 @@ def connect(scheduler: str, device: str = "auto"):
         # One task at a time per worker thread (not the default 1.1): "in flight" is then exactly one chunk.
         with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
             cluster = distributed.LocalCluster(n_workers=where, threads_per_worker=1, processes=True,
-                                               env=worker_env(device), dashboard_address=None)  # fmt: skip
+                                               env=worker_env(device, xla_flags), dashboard_address=None)  # fmt: skip
         with cluster, distributed.Client(cluster) as client:
             yield client
         return
@@ -152,25 +149,24 @@ _CACHE: dict = {}
 _LOCK = threading.Lock()
 
 
-def _worker_state(spec_text: str, spec_path: str | None, device: str, x64: bool):
+def _worker_state(spec_text: str, spec_path: str | None, device: str, x64: bool, settings: Settings):
     """(spec, simulator, dt="auto" simulators, device description), built once per worker process.
 
     The simulator is jitted and compiles on its first chunk; every later chunk
     of the same sweep reuses it. The lock serialises the first build where a
     worker runs several threads.
     """
-    key = (spec_text, device, x64)
+    key = (spec_text, device, x64, settings)
     with _LOCK:
         if key not in _CACHE:
-            import jax
-
-            if jax.config.jax_enable_x64 != x64:
-                jax.config.update("jax_enable_x64", x64)  # mirror the client (the CLI turns x64 on)
+            set_x64(x64)  # mirror the client (the CLI turns x64 on): this worker process's own set-up
             dev = select_device(device)
             spec = parse_spec(spec_text, spec_path)
             if len(_CACHE) >= _CACHE_SIZE:
                 _CACHE.pop(next(iter(_CACHE)))
-            _CACHE[key] = (spec, _run.make_simulator(spec), {}, device_description(dev))
+            sim = _run.make_simulator(spec, settings=settings)
+            kind = _run.prepare_fields(spec, sim)
+            _CACHE[key] = (spec, sim, {}, device_description(dev), kind)
         return _CACHE[key]
 
 
@@ -186,15 +182,16 @@ def _sees_store(out_dir: str, token: str) -> bool:
         return False
 
 
-def compute_chunk(spec_text: str, spec_path: str | None, out_dir: str, token: str, i: int, device: str, x64: bool):
+def compute_chunk(spec_text: str, spec_path: str | None, out_dir: str, token: str, i: int, device: str, x64: bool,
+                  settings: Settings):  # fmt: skip
     """On a worker: compute chunk ``i``; write it into the store if this worker sees it, else return it.
 
     Returns (i, number of rollouts, metrics or None when written here, info
     with the worker's name, device and compile count).
     """
-    spec, sim, auto_sims, dev = _worker_state(spec_text, spec_path, device, x64)
+    spec, sim, auto_sims, dev, kind = _worker_state(spec_text, spec_path, device, x64, settings)
     store = SweepStore(out_dir, spec) if _sees_store(out_dir, token) else None
-    info = dict(worker=f"{socket.gethostname()}:{os.getpid()}", device=dev)
+    info = dict(worker=f"{socket.gethostname()}:{os.getpid()}", device=dev, rhs=kind)
     if store is not None and i in store.done():
         # Already written: Dask reruns a finished task whose result was still on a worker that died
         # (or a cancelled task of an earlier client ran to its end). The marker says the data is there.
@@ -214,13 +211,14 @@ def _compiles(sim, auto_sims) -> int:
 
 # --- the client side ------------------------------------------------------------------------
 def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = False, progress: bool = True,
-                   device: str = "auto") -> SweepStore:  # fmt: skip
+                   device: str = "auto", settings: Settings | None = None) -> SweepStore:  # fmt: skip
     """Run every chunk not yet in the store as a task on the cluster ``scheduler``, then mark it complete.
 
-    Same store, markers and resume semantics as :func:`jaxmm.sweep.run.run_sweep`
+    Same store, markers and resume semantics as :func:`jaxmm.studies.sweep.run.run_sweep`
     (see the module docstring for who writes what). Raises InputError for a bad
     ``--scheduler`` or ``--device`` (before anything is written), and
-    :class:`ClusterError` when a chunk's task keeps killing workers.
+    :class:`ClusterError` when a chunk's task keeps killing workers. ``settings`` travel to
+    the workers with each task.
     """
     import jax
     from tqdm import tqdm
@@ -228,11 +226,14 @@ def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = F
     distributed = _import_distributed()
     t0 = time.perf_counter()
     x64 = bool(jax.config.jax_enable_x64)
-    with connect(scheduler, device) as client:
+    settings = settings or Settings()
+    with connect(scheduler, device, settings.xla_flags) as client:
         # One worker checks the device first: a --device gpu without a GPU fails here, before anything is written.
         dev = client.submit(probe_device, device, pure=False).result()
-        sim = _run.make_simulator(spec)  # for its step only; the client never runs (so never compiles) it
-        store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, device=dev)
+        # For its step and what it will run only; the client never runs (so never compiles) it.
+        sim = _run.make_simulator(spec, settings=settings)
+        store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, device=dev,
+                                            rhs_kind=sim.rhs_kind)  # fmt: skip
         token = uuid.uuid4().hex
         write_text_atomic(store.dir / TOKEN, token)
         done = store.done()
@@ -242,7 +243,7 @@ def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = F
                    file=sys.stderr, desc=f"{spec.system} {spec.mode} on dask", dynamic_ncols=True)  # fmt: skip
         bar.set_postfix_str(f"{n_workers} workers compiling")
         out_abs = str(store.dir.absolute())
-        pending = {i: client.submit(compute_chunk, spec.text, spec.path, out_abs, token, i, device, x64,
+        pending = {i: client.submit(compute_chunk, spec.text, spec.path, out_abs, token, i, device, x64, settings,
                                     key=f"jaxmm-chunk-{i:06d}-{token[:8]}", priority=-i) for i in todo}  # fmt: skip
         workers: dict[str, dict] = {}
         gathered = 0
@@ -262,7 +263,8 @@ def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = F
                 if metrics is not None:
                     store.write_chunk(i, metrics)
                     gathered += 1
-                w = workers.setdefault(info["worker"], dict(chunks=0, device=info["device"], compiles=0))
+                w = workers.setdefault(info["worker"], dict(chunks=0, device=info["device"], rhs=info["rhs"],
+                                                            compiles=0))  # fmt: skip
                 w["chunks"] += 1
                 w["compiles"] = max(w["compiles"], info["compiles"])
                 bar.update(n)

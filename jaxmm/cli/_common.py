@@ -1,0 +1,94 @@
+"""What the CLI's commands share: the run context, progress lines, argument checks, error lines."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+from ..errors import InputError
+
+PROG = "jaxmm"
+
+
+class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Help that shows every option's default and keeps the descriptions' line breaks."""
+
+
+def add_command(sub, name: str, *, help: str, description: str, epilog: str | None = None):
+    return sub.add_parser(name, help=help, description=description, epilog=epilog, formatter_class=Formatter)
+
+
+def number(kind):
+    """An argparse type: ``kind`` (int or float) with a one-line error."""
+
+    def conv(s):
+        try:
+            return kind(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got {s!r}") from None
+
+    conv.__name__ = kind.__name__
+    return conv
+
+
+@dataclasses.dataclass
+class Context:
+    """One CLI invocation: its argv, the settings read from the environment (jaxmm.Settings), quietness."""
+
+    argv: list
+    settings: object
+    quiet: bool = False
+
+    def __post_init__(self):
+        self.t0 = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def say(self, msg: str):
+        """A progress line on stderr (nothing with --quiet)."""
+        if not self.quiet:
+            print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
+
+    @property
+    def log(self):
+        """The progress sink handed to the library (None when quiet)."""
+        return None if self.quiet else self.say
+
+    @contextlib.contextmanager
+    def step(self, key: str, what: str):
+        self.say(f"{what} ...")
+        t = time.perf_counter()
+        yield
+        self.timings[key] = round(time.perf_counter() - t, 3)
+        self.say(f"{what}: done in {self.timings[key]:.1f} s (total {time.perf_counter() - self.t0:.1f} s)")
+
+
+def error(msg):
+    print(f"{PROG}: error: {' '.join(str(msg).splitlines())}", file=sys.stderr, flush=True)
+
+
+def positive(flag: str, value: float, what: str = "number of seconds"):
+    if value is None or not math.isfinite(value) or value <= 0:
+        raise InputError(f"{flag} must be a positive finite {what}, got {value!r}")
+
+
+def check_out_dir(out: Path):
+    """Refuse an --out that cannot become a directory, without creating anything."""
+    if out.exists():
+        if not out.is_dir():
+            raise InputError(f"--out {str(out)!r} exists and is not a directory")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise InputError(f"--out {str(out)!r}: directory is not writable")
+        return
+    parent = out.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"--out {str(out)!r}: {str(parent)!r} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"--out {str(out)!r}: cannot create it inside {str(parent)!r} (not writable)")

@@ -1,0 +1,201 @@
+"""``jaxmm sweep`` (run a sweep file into a result store, then its report), ``jaxmm sweep --merge`` and
+``jaxmm report``.
+
+``jaxmm sweep --merge DIR`` exits with 1 when chunks are missing (an unfinished sweep, not bad input; the
+message names them and their shards).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import InputError
+from ..runtime import DEVICES
+from ._common import add_command, error
+
+
+def add_parser(sub):
+    p = add_command(
+        sub,
+        "sweep",
+        help="run a sweep file (TOML) into a result store, then render its report",
+        description="Run a declarative gain / initial-condition sweep (see sweeps/*.toml) in chunks through the "
+        "batched simulator; results go to DIR/results.zarr (an xarray Dataset), the report to DIR/report/.",
+    )
+    p.add_argument("file", type=Path, nargs="?", metavar="FILE.toml", help="sweep specification")
+    p.add_argument("--out", type=Path, metavar="DIR", help="output directory (required with FILE.toml)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR (on any scheduler)")
+    p.add_argument("--no-report", action="store_true", help="do not render the report at the end")
+    p.add_argument(
+        "--device",
+        default="auto",
+        choices=DEVICES,
+        help="where the rollouts run: auto (a GPU if JAX sees one, else the CPU), cpu, gpu",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the chunks on a Dask cluster: local:N (a LocalCluster of N worker processes here), "
+        "a scheduler address (tcp://host:8786) or a scheduler file (needs pip install 'jaxmm[dist]')",
+    )
+    p.add_argument(
+        "--shard",
+        metavar="I/N",
+        help="job-array mode: run only shard I of N (1 <= I <= N) into the shared store DIR; finish with --merge DIR",
+    )
+    p.add_argument(
+        "--merge",
+        type=Path,
+        metavar="DIR",
+        help="check that every chunk of the sweep in DIR is there (exit 1 naming the missing shards "
+        "and chunks), mark it complete and render its report",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or messages on stderr")
+    p.set_defaults(func=run)
+    r = add_command(
+        sub,
+        "report",
+        help="render the report of a finished sweep",
+        description="Render DIR/report/report.html and report.md from a finished sweep in DIR.",
+    )
+    r.add_argument("dir", type=Path, metavar="DIR", help="a sweep's output directory")
+    r.set_defaults(func=run_report)
+
+
+def _check_sweep_args(args):
+    """The sweep's flags fit together (InputError naming them otherwise); returns the parsed --shard."""
+    from ..studies.sweep.dist import parse_scheduler
+    from ..studies.sweep.shard import parse_shard
+
+    if args.merge is not None:
+        given = [
+            f
+            for f, v in (
+                ("FILE.toml", args.file),
+                ("--out", args.out),
+                ("--resume", args.resume),
+                ("--scheduler", args.scheduler),
+                ("--shard", args.shard),
+            )
+            if v
+        ]
+        if given:
+            raise InputError(f"--merge DIR takes no {', '.join(given)}: it only checks and completes the store in DIR")
+        return None
+    if args.file is None:
+        raise InputError("sweep needs FILE.toml and --out DIR (or --merge DIR)")
+    if args.out is None:
+        raise InputError(f"sweep {args.file}: --out DIR is required")
+    if args.scheduler is not None and args.shard is not None:
+        raise InputError("--scheduler and --shard are alternatives: --shard I/N is for job arrays without Dask")
+    if args.scheduler is not None:
+        parse_scheduler(args.scheduler)
+    return parse_shard(args.shard) if args.shard is not None else None
+
+
+def run(args, ctx) -> int:
+    from ..runtime import select_device
+    from ..studies.sweep import load_spec
+    from ..studies.sweep.run import run_sweep
+
+    shard = _check_sweep_args(args)
+    if args.merge is not None:
+        return _merge(args)
+    spec = load_spec(args.file)  # validates everything before any compute
+    if args.out.exists() and not args.out.is_dir():
+        raise InputError(f"--out {args.out}: exists and is not a directory")
+    if args.scheduler is None:  # Dask workers choose their device themselves (they may have a GPU the client lacks)
+        select_device(args.device)
+    step = f"dt = auto (<= {spec.dt_max:g})" if spec.dt == "auto" else f"dt <= {spec.dt:g}"
+    where = f" on {args.scheduler}" if args.scheduler else (f", shard {shard[0]}/{shard[1]}" if shard else "")
+    ctx.say(
+        f"sweep {args.file}: {spec.n_runs} rollouts of {spec.system} ({spec.mode}) in {spec.n_chunks} chunks "
+        f"of {spec.chunk_size}, {spec.t_final:g} s at {step}{where}"
+    )
+    try:
+        if args.scheduler is not None:
+            from ..studies.sweep.dist import ClusterError, run_sweep_dask
+
+            try:
+                store = run_sweep_dask(
+                    spec,
+                    args.out,
+                    args.scheduler,
+                    resume=args.resume,
+                    progress=not ctx.quiet,
+                    device=args.device,
+                    settings=ctx.settings,
+                )
+            except ClusterError as exc:
+                error(exc)
+                return 1
+        else:
+            store = run_sweep(
+                spec,
+                args.out,
+                resume=args.resume,
+                progress=not ctx.quiet,
+                shard=shard,
+                settings=ctx.settings,
+                log=ctx.log,
+            )
+    except KeyboardInterrupt:
+        from ..studies.sweep.store import SweepStore
+
+        done = len(SweepStore(args.out, spec).done()) if (args.out / "spec.toml").exists() else 0
+        again = f"--shard {args.shard}" if shard else "--resume"
+        error(
+            f"interrupted: {done} of {spec.n_chunks} chunks written; continue with "
+            f"`jaxmm sweep {args.file} --out {args.out} {again}`"
+        )
+        return 130
+    if shard is not None:
+        left = store.missing()
+        print(
+            f"results: {store.zarr_path} (shard {shard[0]}/{shard[1]}: {getattr(store, 'elapsed', 0.0):.1f} s; "
+            f"{spec.n_chunks - len(left)} of {spec.n_chunks} chunks in the store)"
+        )
+        print(f"when every shard has finished: jaxmm sweep --merge {args.out}")
+        return 0
+    print(f"results: {store.zarr_path} ({spec.n_runs} rollouts, {getattr(store, 'elapsed', 0.0):.1f} s)")
+    execution = getattr(store, "execution", None)
+    if execution:
+        print(
+            f"dask: {execution['n_chunks']} chunks on {len(execution['workers'])} workers, "
+            f"{execution['written_by_workers']} written by the workers, {execution['gathered_by_client']} "
+            "gathered by the client"
+        )
+    if not args.no_report:
+        return render(args.out)
+    return 0
+
+
+def _merge(args) -> int:
+    """--merge DIR: exit 0 when every chunk is there (COMPLETE written, report rendered), 1 naming the
+    missing chunks and their shards otherwise, 2 when DIR holds no sweep."""
+    from ..studies.sweep.run import merge_sweep
+    from ..studies.sweep.store import IncompleteError
+
+    try:
+        store = merge_sweep(args.merge)
+    except IncompleteError as exc:
+        error(exc)
+        return 1
+    print(f"complete: {store.zarr_path} ({store.spec.n_runs} rollouts in {store.spec.n_chunks} chunks)")
+    if not args.no_report:
+        return render(args.merge)
+    return 0
+
+
+def render(out: Path) -> int:
+    """Open the finished sweep in ``out`` and write its report into ``out/report/``."""
+    from ..report.render import render_report
+    from ..studies.sweep.store import open_results
+
+    info = render_report(open_results(out), out)
+    print(f"report: {info['html']}")
+    return 0
+
+
+def run_report(args, ctx) -> int:
+    return render(args.dir)

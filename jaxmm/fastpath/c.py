@@ -1,0 +1,290 @@
+"""Closed forms as compiled C kernels that XLA calls (the CPU fast path's inner loop).
+
+Why: XLA's CPU backend fuses a large elementwise graph with several outputs
+into one loop *per output*, each recomputing every shared intermediate
+(measured on the (nh,nh) dynamic closed form: 5.8x the graph's operations,
+and the per-step torque made it 2-3x worse again; making the shared values
+materialise instead costs as much in memory traffic and kernel launches).
+A C function computes every intermediate once, in registers, for ``BLK``
+rollouts at a time (one SIMD vector of float64 per value).
+
+What is emitted, from the same SymPy expressions as the Python closed form
+(:mod:`jaxmm.fastpath.emit`):
+
+- a block function: straight-line code on GCC/Clang vector-extension types
+  (``vd``: BLK doubles; ``vl``: a lane mask), one statement per temporary of
+  :func:`jaxmm.fastpath.emit.schedule`. Explicit vectors, because gcc 12's
+  auto-vectoriser gave up on the same code written as a loop over lanes
+  (mixed mask precisions after if-conversion), leaving it scalar;
+- an XLA FFI handler (the C API of ``xla/ffi/api/c_api.h``; no C++): it
+  gathers ``BLK`` rollouts' inputs (an unbatched argument, e.g. shared gains,
+  is read with stride 0 and broadcast into its vector once per call), calls
+  the block function and scatters the outputs. Any number of leading batch
+  dimensions is accepted (``vmap_method="expand_dims"``);
+- for a rate of a state (the first output leaf shaped like the first
+  argument), a fused classical RK4 step (:func:`step_source`): the
+  all-outputs block at the step's start and the first-output block for
+  stages 2-4, with the stage updates in C. One call per step instead of
+  four: measured 0.39 -> 0.34 us per (nh,h) rollout-step on one core.
+
+sin, cos and atan2 are ports of :mod:`jaxmm.fastmath` (same coefficients,
+same reduction; within a few ulp of libm), so they vectorise too. Compiled
+with ``-O2 -march=native -fno-math-errno -fno-trapping-math`` and no
+``-ffast-math``: NaN and infinity keep their IEEE meaning (the diagnostics
+rely on them), only FMA contraction may change the last bits. Shared
+libraries are cached next to the generated Python
+(``Settings.closed_form_dir``), keyed by the source, the compiler command
+and the CPU, so a different machine never loads a library built for another
+instruction set.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import importlib.resources
+import math
+import os
+import platform
+import shutil
+import string
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import sympy as sp
+
+from . import emit
+from . import symbolic as S
+
+BLK = 4  # rollouts per block: one AVX2 float64 vector (measured faster than 8 lanes of AVX-512 here)
+# Bump when kernel_source's output changes (the block functions and handlers are cached with the Python source).
+C_VERSION = 6  # (the prelude is not part of it: it is prepended at build time, keyed there)
+
+
+def _kernel_file(name: str) -> str:
+    """A C source shipped with the package (``jaxmm/fastpath/kernels/``)."""
+    return importlib.resources.files(__package__).joinpath("kernels", name).read_text()
+
+
+# GCC/Clang vector extensions (kernels/prelude.h): vd holds one value of BLK rollouts, vl a lane mask (-1 true,
+# 0 false). Explicit vectors rather than a lane loop for the auto-vectoriser, which gives up on these kernels (mixed
+# mask precisions after if-conversion, gcc 12). sin, cos, atan2 there are jaxmm.fastpath.fastmath's float64
+# algorithms (same constants and steps; that module cites them).
+PRELUDE = _kernel_file("prelude.h")
+PRELUDE_HEADER = f"#define BLK {BLK}\n{PRELUDE}\n"
+_HANDLER = string.Template(_kernel_file("handler.c.in"))
+_STEP = string.Template(_kernel_file("step.c.in"))
+
+_CFUNCS = {
+    sp.sin: "vsin", sp.cos: "vcos", sp.tan: "vtan", sp.exp: "vexp", sp.log: "vlog", sp.tanh: "vtanh",
+    S.Abs: "vfabs", S.Sqrt: "vsqrt", S.Sign: "vsign", S.Floor: "vfloor", S.Acos: "vacos", S.Asin: "vasin",
+    S.Atan: "vatan", S.Atan2: "vatan2", S.Fmod: "vfmod", S.Max: "vmax", S.Min: "vmin",
+}  # fmt: skip
+_BOOL = (S.Lt, S.Le, S.Gt, S.Ge, S.Eq, S.Ne, S.And, S.Or, S.Not, S.IsFinite)
+
+
+
+
+
+def is_bool(e) -> bool:
+    """Whether an expression is a predicate (printed as a lane mask ``vl``) rather than a number (``vd``)."""
+    if e is sp.true or e is sp.false or isinstance(e, _BOOL):
+        return True
+    return isinstance(e, S.Select) and is_bool(e.args[1])
+
+
+class CPrinter(emit.Printer):
+    """Prints SymPy expressions as C vector expressions over BLK rollouts (numbers ``vd``, predicates ``vl``)."""
+
+    def __call__(self, e) -> str:
+        if e in self.names:
+            return self.names[e]
+        if e is sp.true or e is sp.false:
+            return "VL_TRUE" if e is sp.true else "VL_FALSE"
+        if e.is_Number or isinstance(e, sp.NumberSymbol):
+            text = emit._literal(e)
+            return "VD(" + {"_m.nan": "NAN", "_m.inf": "INFINITY", "(-_m.inf)": "(-INFINITY)"}.get(text, text) + ")"
+        func = type(e)
+        if func in emit._CMP:
+            a, b = e.args
+            return f"({self(a)} {emit._CMP[func]} {self(b)})"
+        if func is S.Select:
+            c, a, b = e.args
+            return f"{'vsel_l' if is_bool(a) else 'vsel'}({self(c)}, {self(a)}, {self(b)})"
+        if func is S.And:
+            return f"({self(e.args[0])} & {self(e.args[1])})"
+        if func is S.Or:
+            return f"({self(e.args[0])} | {self(e.args[1])})"
+        if func is S.Not:
+            return f"(~{self(e.args[0])})"
+        if func is S.IsFinite:
+            return f"visfinite({self(e.args[0])})"
+        if func in _CFUNCS:
+            return f"{_CFUNCS[func]}({', '.join(self(a) for a in e.args)})"
+        if e.is_Add or e.is_Mul or e.is_Pow:
+            return super().__call__(e)
+        raise S.Unsupported(f"no C printer for {func.__name__}")
+
+    def _ipow(self, b, n):
+        return f"vpowi({b}, {n})"
+
+    def _sqrt(self, b):
+        return f"vsqrt({b})"
+
+    def _power(self, b, e):
+        return f"vpow({b}, {e})"
+
+
+def _braced(rows):
+    return ", ".join("{" + ", ".join(str(v) for v in (list(r) or [0])) + "}" for r in rows)
+
+
+def _size(shape) -> int:
+    return int(math.prod(shape))
+
+
+def _offsets(shapes):
+    """First flat scalar index of each leaf."""
+    offs, n = [], 0
+    for s in shapes:
+        offs.append(n)
+        n += _size(s)
+    return offs
+
+
+def _handler(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
+    """The FFI handler ``{name}_ffi`` around the block function ``{name}_block``."""
+    return _HANDLER.substitute(
+        handler=f"{name}_ffi", block=f"{name}_block", name=name, n_in=n_in, n_out=n_out,
+        n_in_leaves=len(in_shapes), n_out_leaves=len(out_shapes),
+        in_ranks=", ".join(str(len(s)) for s in in_shapes), in_dims=_braced(in_shapes),
+        in_sizes=", ".join(str(_size(s)) for s in in_shapes),
+        out_ranks=", ".join(str(len(s)) for s in out_shapes), out_dims=_braced(out_shapes),
+        out_sizes=", ".join(str(_size(s)) for s in out_shapes),
+        in_offs=", ".join(str(v) for v in _offsets(in_shapes)),
+        out_offs=", ".join(str(v) for v in _offsets(out_shapes)),
+    )  # fmt: skip
+
+
+def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, in_shapes, out_shapes) -> str:
+    """C source of the block function and the FFI handler ``{name}_ffi`` (see the module docstring);
+    :func:`build` compiles one or more of these after :data:`PRELUDE_HEADER`.
+
+    ``outputs`` are the flat output expressions, in the order of ``out_shapes`` (each leaf row-major).
+    """
+    pr = CPrinter({s: n for s, n in zip(arg_syms, arg_names, strict=True)})
+    lines = [f"static void {name}_block(const vd* in, vd* out) {{"]
+    lines += [f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)]
+    lines += [f"  const {'vl' if is_bool(e) else 'vd'} {tmp} = {text};" for tmp, text, e in emit.schedule(outputs, pr)]
+    lines += [f"  out[{k}] = {pr(e)};" for k, e in enumerate(outputs)]
+    lines.append("}")
+    return "\n".join(lines) + "\n" + _handler(name, len(arg_syms), len(outputs), in_shapes, out_shapes)
+
+
+def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
+    """C source of ``{name}_step_ffi``: one RK4 step in one call, from the block functions of
+    ``{name}_all`` (every output) and ``{name}_first`` (the first output leaf, the rate of the first
+    argument leaf; both of :func:`kernel_source`). Its arguments are those of ``{name}_all`` and a
+    scalar dt last; its results those of ``{name}_all``, the first leaf replaced by the stepped state.
+    Saves three calls, their gathers and scatters and XLA's three stage updates per step.
+    """
+    n_x = _size(out_shapes[0])
+    block = _STEP.substitute(name=name, n_in=n_in, n_x=n_x, all=f"{name}_all", first=f"{name}_first")
+    return block + _handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
+
+
+# --- building and loading ---------------------------------------------------------------------------------------
+
+_FLAGS = ("-O2", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=gnu11")
+_LOCK = threading.Lock()  # one build and one registration at a time (a sweep runs a thread per device)
+_REGISTERED: dict[str, tuple] = {}  # FFI target name -> (library path, the loaded ctypes.CDLL: kept loaded)
+
+
+def compiler(cc: str | None = None) -> str | None:
+    """The C compiler command: ``cc`` (``Settings.cc``) if given and on PATH, else cc, gcc or clang on PATH;
+    None if there is none."""
+    for cand in (cc, "cc", "gcc", "clang"):
+        if cand and shutil.which(cand.split()[0]):
+            return cand
+    return None
+
+
+def _cpu_tag() -> str:
+    """What -march=native depends on: the machine and its CPU feature flags."""
+    flags = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = line
+                break
+    except OSError:
+        flags = platform.processor()
+    return hashlib.sha256(f"{platform.machine()}|{flags}".encode()).hexdigest()[:12]
+
+
+class BuildError(RuntimeError):
+    """No C compiler, or it failed (the message carries its output)."""
+
+
+def build(kernels: str, name: str, directory: Path, cc: str | None = None) -> Path:
+    """Compile :data:`PRELUDE_HEADER` + ``kernels`` (of :func:`kernel_source`) into a shared library in
+    ``directory`` with the compiler :func:`compiler` finds for ``cc``, cached by the source, the compiler
+    command and the CPU."""
+    import jax.ffi
+
+    source = PRELUDE_HEADER + kernels
+    cc = compiler(cc)
+    if cc is None:
+        raise BuildError("no C compiler found (set JAXMM_CC or CC)")
+    cmd = [*cc.split(), *_FLAGS, f"-I{jax.ffi.include_dir()}"]
+    key = hashlib.sha256(f"{source}\n{cmd}\n{_cpu_tag()}".encode()).hexdigest()[:16]
+    out = directory / f"{name}_{key}.so"
+    with _LOCK:
+        if not out.exists():
+            _compile(cmd, source, name, directory, out)
+    return out
+
+
+def _compile(cmd, source, name, directory: Path, out: Path):
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        src = Path(tmp) / f"{name}.c"
+        src.write_text(source)
+        lib = Path(tmp) / "lib.so"
+        proc = subprocess.run([*cmd, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise BuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
+        os.replace(lib, out)  # atomic: a concurrent process sees the whole library or none
+
+
+_PROBE: dict = {}
+
+
+def probe(directory: Path, cc: str | None = None) -> str | None:
+    """Whether kernels can be built (by ``cc``, in ``directory``) and loaded here: None, or why not
+    (checked once per process for each compiler and directory)."""
+    key = (str(directory), cc)
+    if key not in _PROBE:
+        x = sp.Symbol("x")
+        try:
+            lib = build(kernel_source("jaxmm_probe", [x], ["x"], [2 * x], [()], [()]), "probe", directory, cc)
+            register(lib, "jaxmm_probe_ffi")
+            _PROBE[key] = None
+        except (BuildError, OSError) as e:
+            _PROBE[key] = str(e)[:500] or type(e).__name__
+    return _PROBE[key]
+
+
+def register(library: Path, symbol: str) -> str:
+    """Register ``symbol`` of ``library`` as an XLA FFI target on CPU; returns the target name."""
+    import jax.ffi
+
+    target = f"jaxmm_{symbol}_{library.stem.rsplit('_', 1)[-1]}"
+    with _LOCK:
+        if target not in _REGISTERED:
+            lib = ctypes.CDLL(str(library))
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+            _REGISTERED[target] = (str(library), lib)
+    return target
