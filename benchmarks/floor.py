@@ -66,10 +66,10 @@ def generated_c(system_name: str, mode: str) -> Generated:
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-
-    import jaxmm
     from jaxmm.codegen import c
     from jaxmm.systems.closed_form import derive
+
+    import jaxmm
 
     S = jaxmm.get_system(system_name)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))

@@ -73,10 +73,10 @@ def one(system_name, mode, blocks, reps, dt=1e-3):
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
-
-    import jaxmm
     from jaxmm.codegen import c
     from jaxmm.systems.closed_form import derive
+
+    import jaxmm
 
     S = jaxmm.get_system(system_name)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))

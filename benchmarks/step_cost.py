@@ -35,11 +35,11 @@ def child(variant, system, B, steps, dt=1e-3):
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
+    from jaxmm.systems.closed_form import closed_loop_rhs
 
     import jaxmm
     import jaxmm.integrate as I
     from jaxmm.summaries import SummaryConfig
-    from jaxmm.systems.closed_form import closed_loop_rhs
 
     S = jaxmm.get_system(system)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))

@@ -242,7 +242,6 @@ def _diffrax_rk4():
 def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
     jax = _setup("float64")
     import diffrax
-
     from jaxmm.host_devices import batch_sharding
     from jaxmm.systems.closed_form import closed_loop_rhs
 
@@ -251,8 +250,15 @@ def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
     S = sim.system
     x0 = _start_states(S, B, g, p, task, mode)
     if rhs.startswith("fast"):
-        f = closed_loop_rhs(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                            example=(x0[0], g, p, p, task), backend="xla" if rhs == "fast-xla" else "auto").rate
+        f = closed_loop_rhs(
+            S,
+            mode=mode,
+            coriolis="christoffel",
+            correction=True,
+            exact_model=True,
+            example=(x0[0], g, p, p, task),
+            backend="xla" if rhs == "fast-xla" else "auto",
+        ).rate
     else:
         f = lambda x, g, p, n, t: S.rhs(x, g, p, n, t, mode=mode)[0]  # noqa: E731
     term = diffrax.ODETerm(lambda t, y, args: f(y, g, p, p, task))

@@ -74,4 +74,3 @@ def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagno
         min_rcond=jnp.fmin(d.min_rcond, info.rcond),
         max_kl_norm=jnp.fmax(d.max_kl_norm, info.kl_norm),
     )
-

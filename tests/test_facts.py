@@ -36,7 +36,9 @@ def test_outcome_and_flag_tables():
     bits = outcomes.FLAG_BITS
     assert bits == tuple(1 << i for i in range(len(bits)))  # one bit each, in the order of first_step
     assert outcomes.describe_flags(outcomes.FLAG_SINGULAR | outcomes.FLAG_NONFINITE) == [
-        outcomes.FLAG_NAMES[outcomes.FLAG_NONFINITE], outcomes.FLAG_NAMES[outcomes.FLAG_SINGULAR]]
+        outcomes.FLAG_NAMES[outcomes.FLAG_NONFINITE],
+        outcomes.FLAG_NAMES[outcomes.FLAG_SINGULAR],
+    ]
     a = outcomes.outcome_attrs()
     assert a["flag_values"] == list(range(6)) and len(a["flag_meanings"].split()) == 6
     assert outcomes.flag_attrs()["flag_masks"] == list(bits)

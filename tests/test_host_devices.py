@@ -53,8 +53,13 @@ def test_without_the_call_jax_keeps_its_one_cpu_device():
 def test_settings_read_the_environment_once_and_name_bad_variables():
     s = runtime.Settings.from_env({"JAXMM_HOST_DEVICES": "3", "JAXMM_FAST_BACKEND": "XLA", "JAXMM_CACHE_DIR": "/x",
                                    "CC": "clang", "XLA_FLAGS": "--xla_dump_to=/tmp/x"})  # fmt: skip
-    assert (s.host_devices, s.backend, str(s.cache_dir), s.cc, s.xla_flags) == (3, "xla", "/x", "clang",
-                                                                                "--xla_dump_to=/tmp/x")
+    assert (s.host_devices, s.backend, str(s.cache_dir), s.cc, s.xla_flags) == (
+        3,
+        "xla",
+        "/x",
+        "clang",
+        "--xla_dump_to=/tmp/x",
+    )
     assert runtime.Settings.from_env({"JAXMM_CC": "gcc-12", "CC": "clang"}).cc == "gcc-12"
     assert runtime.Settings.from_env({}) == runtime.Settings()
     for bad in ("0", "two", "-2"):

@@ -193,7 +193,7 @@ def test_theoretical_boundaries():
     assert M.boundaries("gains.K1", "nhnh")[0][0] == 0.5
     assert M.boundaries("gains.K1", "nhnh", "kinematic") == []
     assert M.boundaries("gains.Lambda_2", "nhnh")[0][0] == 0.5
-    (v, label), = M.boundaries("gains.K2", "nhnh", k_max=4.0)
+    ((v, label),) = M.boundaries("gains.K2", "nhnh", k_max=4.0)
     assert v == 8.0 and "empirical Kmax" in label
     assert M.boundaries("gains.K2", "nhh", k_max=4.0) == []  # Theorem 1 has no K2 condition
     assert M.boundaries("gains.K2", "nhnh") == []  # no Kmax known
@@ -277,7 +277,7 @@ def test_relative_axis_boundary_is_a_factor_of_the_baseline():
     ds["gains.K1"].attrs.update(relative=1, baseline=100.0)
     base = M.baseline_values(ds)
     assert base == {"gains.k3": 2.0, "gains.K1": 100.0}
-    (v, label), = M.axis_boundaries(ds, "gains.k3", math.nan, base)[0]
+    ((v, label),) = M.axis_boundaries(ds, "gains.k3", math.nan, base)[0]
     assert v == 0.25 and "factor of the baseline 2" in label
     assert M.axis_boundaries(ds, "gains.K1", math.nan, base)[0][0][0] == pytest.approx(0.005)
     bounds, notes = M.axis_boundaries(ds, "gains.k3", math.nan, {})  # baseline unknown: say so, draw nothing
@@ -381,7 +381,7 @@ def test_real_sweep_report_html(real_report):
     assert p.index == [f"#{i}" for i in ids]  # the index lists every figure, and no more
     assert p.figure_ids == ids
     assert not re.search(r"""(src|href)=["'](?!data:|#)""", page)  # self-contained
-    for must in ("Pareto", "Best gains", "Wilson", "gains.K2", "git_revision", "dt used", 'log = [1.0, 100.0, 2]'):
+    for must in ("Pareto", "Best gains", "Wilson", "gains.K2", "git_revision", "dt used", "log = [1.0, 100.0, 2]"):
         assert must in page
 
 
@@ -437,7 +437,11 @@ def test_violated_conditions_names_each_broken_sufficient_condition():
     both = jaxmm.stack([g, bad])
     bits = violation_bits("nhnh", "dynamic", both, np.array([3.2649191, 3.2649191]))
     assert bits[0] == 0 and [t for i, t in enumerate(bit_texts("nhnh")) if bits[1] & (1 << i)] == [
-        "k3 > 1/2", "K1 > 1/2", "Lambda > I/2", "K2 > Kmax^2/2"]
+        "k3 > 1/2",
+        "K1 > 1/2",
+        "Lambda > I/2",
+        "K2 > Kmax^2/2",
+    ]
     unknown = np.array([np.nan, np.nan])  # Kmax unknown: K2 not judged
     assert violation_bits("nhnh", "dynamic", both, unknown)[1] == 0b0111
     assert violation_bits("nhnh", "kinematic", both, np.array([3.3, 3.3]))[1] == 0b0101

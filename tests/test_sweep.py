@@ -945,8 +945,9 @@ def test_chunks_cover_every_run_once(n_runs, chunk):
         def run(self, **batch):
             self.batches.append(batch)
             k2 = np.asarray(batch["gains"].K2)
-            return types.SimpleNamespace(summary={"outcome": k2, "final_error": np.stack([k2, -k2], axis=1),
-                                                  "max_kl_norm": np.ones_like(k2)})
+            return types.SimpleNamespace(
+                summary={"outcome": k2, "final_error": np.stack([k2, -k2], axis=1), "max_kl_norm": np.ones_like(k2)}
+            )
 
     sim = Recorder()
     got = np.concatenate([sweep_run.run_chunk(spec, sim, i)["outcome"] for i in range(spec.n_chunks)])

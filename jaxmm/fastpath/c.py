@@ -85,9 +85,6 @@ _CFUNCS = {
 _BOOL = (S.Lt, S.Le, S.Gt, S.Ge, S.Eq, S.Ne, S.And, S.Or, S.Not, S.IsFinite)
 
 
-
-
-
 def is_bool(e) -> bool:
     """Whether an expression is a predicate (printed as a lane mask ``vl``) rather than a number (``vd``)."""
     if e is sp.true or e is sp.false or isinstance(e, _BOOL):

@@ -585,8 +585,10 @@ def _linear_solve(params, ins):
         cols.append(col)
     A = np.stack(cols, axis=1)
     x = solve(A, b)
-    if len(mv_consts) == 1 and mv_consts[0].shape == A.shape and all(
-        mv_consts[0][i, j] == A[i, j] for i in range(n) for j in range(n)
+    if (
+        len(mv_consts) == 1
+        and mv_consts[0].shape == A.shape
+        and all(mv_consts[0][i, j] == A[i, j] for i in range(n) for j in range(n))
     ):
         _solved()[id(x)] = (mv_consts[0], b, x)  # matvec is "A @ v" with A this very array
     return [x]

@@ -672,8 +672,10 @@ def roa_samples_map(ds, roa: list[dict]) -> FigureItem:
     _fig_legend(fig, handles, "outcome")
     fig.suptitle(_title(ds, "Region of attraction: Monte-Carlo samples"), fontsize=11)
     pooled = roa[-1] if roa else None
-    text = "Monte-Carlo samples coloured by outcome class; outlined: samples inside the largest Lyapunov level " \
-           "set {V(0) < c*} whose samples all converged (c*: the smallest V(0) among non-converged samples)."
+    text = (
+        "Monte-Carlo samples coloured by outcome class; outlined: samples inside the largest Lyapunov level "
+        "set {V(0) < c*} whose samples all converged (c*: the smallest V(0) among non-converged samples)."
+    )
     if pooled:
         text += (f" All samples together: {pooled['k']}/{pooled['n']} converged, ROA fraction "
                  f"{fmt(pooled['fraction'], 3)} (95 % Wilson interval [{fmt(pooled['low'], 3)}, "
@@ -834,8 +836,10 @@ def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
     if not rest:
         over = "one run per value"
     fig.suptitle(_title(ds, f"Metrics against {dim}"), fontsize=11)
-    text = (f"Convergence rate of the slower subsystem, settling time, peak input and converged fraction against "
-            f"{dim}: {over}; all runs, converged or not; dashed black: theoretical boundary where it applies.")
+    text = (
+        f"Convergence rate of the slower subsystem, settling time, peak input and converged fraction against "
+        f"{dim}: {over}; all runs, converged or not; dashed black: theoretical boundary where it applies."
+    )
     return FigureItem(f"line_{safe_name(dim)}.png", f"Metrics against {dim}", fig, _caption(text, notes))
 
 
@@ -864,8 +868,10 @@ def pareto_plot(ds, coords: dict, values: dict, front: np.ndarray, unit_text: st
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=9, loc="best")
     fig.suptitle(_title(ds, "Pareto front: convergence rate against peak input"), fontsize=11)
-    text = (f"Each grey point is a converged {unit_text}; red: the non-dominated ones (no other has a higher rate "
-            f"and a lower peak input); their coordinates are in the Pareto table.")
+    text = (
+        f"Each grey point is a converged {unit_text}; red: the non-dominated ones (no other has a higher rate "
+        f"and a lower peak input); their coordinates are in the Pareto table."
+    )
     return FigureItem("pareto.png", "Pareto front: rate vs. peak input", fig, text)
 
 

@@ -163,9 +163,11 @@ def build(ds) -> Report:
             trows.append(cells + [f"{r['k']} / {r['n']}", M.fmt(r["fraction"]),
                                   f"[{M.fmt(r['low'])}, {M.fmt(r['high'])}]", M.fmt(r["c_star"]),
                                   str(r["n_inside"])])  # fmt: skip
-        cap = ("Monte-Carlo estimate of the region of attraction: fraction of converged samples with its 95 % Wilson "
-               "score interval; c* is the smallest Lyapunov value V(0) (paper (19)/(34)/(39)) among non-converged "
-               "samples, so every sample with V(0) < c* converged (inf: all converged).")
+        cap = (
+            "Monte-Carlo estimate of the region of attraction: fraction of converged samples with its 95 % Wilson "
+            "score interval; c* is the smallest Lyapunov value V(0) (paper (19)/(34)/(39)) among non-converged "
+            "samples, so every sample with V(0) < c* converged (inf: all converged)."
+        )
         if grid:
             cap += " One row per grid point, then all samples pooled over the grid."
         if notes:

@@ -62,10 +62,23 @@ CONDITIONS: dict[str, dict[str, Condition]] = {
         for c in (
             Condition(theorem="Theorem 2", **_K3),
             Condition(theorem="Theorem 2", **_K1),
-            Condition(key="Lambda", text="Lambda > I/2", theorem="Theorem 2", subsystem=1,
-                      modes=("dynamic", "kinematic"), bound=_half),  # fmt: skip
-            Condition(key="K2", text="K2 > Kmax^2/2", theorem="Theorem 2", subsystem=1, modes=("dynamic",),
-                      bound=_half_kmax_squared, needs_kmax=True),  # fmt: skip
+            Condition(
+                key="Lambda",
+                text="Lambda > I/2",
+                theorem="Theorem 2",
+                subsystem=1,
+                modes=("dynamic", "kinematic"),
+                bound=_half,
+            ),  # fmt: skip
+            Condition(
+                key="K2",
+                text="K2 > Kmax^2/2",
+                theorem="Theorem 2",
+                subsystem=1,
+                modes=("dynamic",),
+                bound=_half_kmax_squared,
+                needs_kmax=True,
+            ),  # fmt: skip
         )
     },
 }

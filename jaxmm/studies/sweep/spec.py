@@ -271,10 +271,10 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
     _check_keys(where, "top level", doc, TOP_KEYS)
     sw = doc.get("sweep")
     if sw is None:
-        _err(where, "missing [sweep] table (it needs at least system = \"nhh\" or \"nhnh\")")
+        _err(where, 'missing [sweep] table (it needs at least system = "nhh" or "nhnh")')
     _check_keys(where, "sweep", sw, SWEEP_KEYS)
     if "system" not in sw:
-        _err(where, "[sweep] system is required: \"nhh\" or \"nhnh\"")
+        _err(where, '[sweep] system is required: "nhh" or "nhnh"')
     kw = dict(system=_choice(where, "[sweep] system", sw["system"], sorted(SYSTEMS)))
     if "mode" in sw:
         kw["mode"] = _choice(where, "[sweep] mode", sw["mode"], MODES)
@@ -286,7 +286,7 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         if sw["dt"] == "auto":
             kw["dt"] = "auto"
         elif isinstance(sw["dt"], str):
-            _err(where, f"[sweep] dt must be a positive number of seconds or \"auto\", got {sw['dt']!r}")
+            _err(where, f'[sweep] dt must be a positive number of seconds or "auto", got {sw["dt"]!r}')
         else:
             kw["dt"] = float(_number(where, "[sweep] dt", sw["dt"], positive=True))
     for key in ("dt_max", "dt_safety"):
@@ -299,8 +299,11 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
     if "coriolis" in sw:
         kw["coriolis"] = _choice(where, "[sweep] coriolis", sw["coriolis"], CORIOLIS_FACTORIZATIONS)
     if "fast" in sw:
-        _err(where, "[sweep] fast: the generated right-hand side is now the default; remove the key "
-             "(rhs = \"reference\" selects the autodiff reference)")
+        _err(
+            where,
+            "[sweep] fast: the generated right-hand side is now the default; remove the key "
+            '(rhs = "reference" selects the autodiff reference)',
+        )
     if "correction" in sw:
         if not isinstance(sw["correction"], bool):
             _err(where, f"[sweep] correction must be true or false, got {sw['correction']!r}")
@@ -325,7 +328,7 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
 
     fixed = doc.get("set", {})
     if not isinstance(fixed, dict):
-        _err(where, "[set] must be a table of \"KEY\" = value")
+        _err(where, '[set] must be a table of "KEY" = value')
     kw["fixed"] = dict(fixed)
 
     axes_raw = doc.get("axis", [])
@@ -343,7 +346,7 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
             _err(where, f"[montecarlo] seed must be a non-negative integer, got {seed!r}")
         box = mc.get("box")
         if not isinstance(box, dict) or not box:
-            _err(where, "[montecarlo.box] must give at least one \"KEY\" = [lo, hi]")
+            _err(where, '[montecarlo.box] must give at least one "KEY" = [lo, hi]')
         clean = {}
         for k, v in box.items():
             if not (isinstance(v, list) and len(v) == 2):
@@ -394,5 +397,3 @@ def load_spec(path) -> SweepSpec:
     if not p.is_file():
         raise InputError(f"sweep file not found: {p}" + (" (it is a directory)" if p.is_dir() else ""))
     return parse_spec(p.read_text(), str(p))
-
-

@@ -292,4 +292,3 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
         if a.relative:  # the value its factors multiply (the report draws boundaries in factors of it)
             ds[a.key].attrs["baseline"] = spec._baseline_value(base, a.key)
     return ds
-
