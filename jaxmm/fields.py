@@ -31,6 +31,7 @@ import warnings
 import jax
 import jax.numpy as jnp
 
+from . import summaries as _summ
 from .choices import RHS
 from .integrate import VectorField, rk4_step
 from .runtime import Settings
@@ -120,12 +121,83 @@ def resolve_backend(backend: str, dtype, settings: Settings) -> str:
     return "xla"
 
 
+def summary_update_form(n_x: int, info_struct, summary: tuple, settings: Settings):
+    """The closed form of :func:`jaxmm.summaries.update` for ``summary`` = (SummaryConfig, singular_tol,
+    frenet_tol): arguments (acc, step, x, info, dt, t_tail), outputs the accumulator (float64 values; int32
+    ones held exactly). ``info_struct``: the StepInfo shapes of the loop's right-hand side."""
+    from .fastpath import closed_form
+
+    cfg, singular_tol, frenet_tol = summary
+    f64 = jnp.float64
+    acc = _struct(_summ.init(info_struct.tau.shape[0], f64))
+    example = (acc, jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((n_x,), f64), info_struct,
+               jax.ShapeDtypeStruct((), f64), jax.ShapeDtypeStruct((), f64))  # fmt: skip
+
+    def upd(acc, step, x, info, dt, t_tail):
+        return _summ.update(acc, step, x, info, dt=dt, t_tail=t_tail, cfg=cfg, singular_tol=singular_tol,
+                            frenet_tol=frenet_tol)  # fmt: skip
+
+    leaves, tree = jax.tree_util.tree_flatten(example)
+    key = ("summary_update", summary, tree, tuple((v.shape, v.dtype) for v in leaves), str(settings.closed_form_dir))
+    with _LOCK:
+        if key not in _FORMS:
+            _FORMS[key] = closed_form(upd, *example, name=f"summary_update_x{n_x}_t{info_struct.tau.shape[0]}",
+                                      cache_dir=settings.closed_form_dir)  # fmt: skip
+        return _FORMS[key]
+
+
+STEPS_ROWS = 64  # save intervals per multi-step kernel call when a trajectory is saved (one kernel variant)
+
+
+def _steps_kernel(cf, settings, n_x, info_struct, summary, exact_model):
+    """The multi-step field method (``VectorField.steps``) of the C closed form ``cf``, for ``summary``: one kernel
+    for one save interval per call (sweeps save only the end state) and one for up to STEPS_ROWS intervals
+    (trajectories: XLA's per-call cost, about 15 us, is then paid once per STEPS_ROWS save points)."""
+    from .fastpath import namespaces
+    from .fastpath.ffi import build_steps
+
+    upd_form = summary_update_form(n_x, info_struct, summary, settings)
+    kernels = {m: build_steps(cf, upd_form, settings.closed_form_dir, settings.cc, m) for m in (1, STEPS_ROWS)}
+    cfg, singular_tol, frenet_tol = summary
+
+    def reference(x, acc, step, form_args, dt, t_tail, n_int, n, m):
+        """The same intervals in JAX (the generated JAX form, the summaries' own update): the kernel's JVP."""
+
+        def one(carry, _):
+            y, a, k = carry
+            y_new, info = rk4_step(lambda z: cf(z, *form_args, ops=namespaces.FAST_JAX), y, dt)
+            a = _summ.update(a, k, y, info, dt=dt, t_tail=t_tail, cfg=cfg, singular_tol=singular_tol,
+                             frenet_tol=frenet_tol)  # fmt: skip
+            return (y_new, a, k + 1), info.tau
+
+        def interval(carry, j):
+            y, a, k = carry
+            (y_n, a_n, k_n), taus = jax.lax.scan(one, (y, a, k), None, length=n)
+            keep = j < n_int
+            new = jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), (y_n, a_n, k_n), (y, a, k))
+            return new, (jnp.where(keep, y, 0.0), jnp.where(keep, taus[0], 0.0))
+
+        (xe, ae, _), (xs, taus) = jax.lax.scan(interval, (x, acc, step), jnp.arange(m, dtype=jnp.int32))
+        return xe, ae, xs, taus
+
+    def steps(x, acc, step, args, dt, t_tail, n, n_intervals, m):
+        g, p, nom, t = args
+        form_args = (g, nom, t) if exact_model else (g, p, nom, t)
+        ref = lambda *a: reference(*a, n, m)  # noqa: E731
+        return kernels[m](x, acc, step, form_args, dt, t_tail, n, n_intervals, reference=ref)
+
+    steps.rows = (1, STEPS_ROWS)
+    return steps
+
+
 def generated_field(system, *, mode, coriolis, correction, exact_model, example, backend="auto",
-                    settings: Settings | None = None, log=None, ops=None) -> VectorField:  # fmt: skip
+                    settings: Settings | None = None, log=None, ops=None, summary=None) -> VectorField:  # fmt: skip
     """The closed form of ``system.rhs`` as a field (see the module docstring); built now, called later.
 
     ``backend``: "c", "xla" or "auto" (:func:`resolve_backend`); ``ops``: the namespace of the XLA
     form (default: :data:`~jaxmm.fastpath.namespaces.FAST_JAX` on CPU, the native functions elsewhere).
+    ``summary``: (SummaryConfig, singular_tol, frenet_tol) of the rollouts to come: with the C backend the
+    field then also gets a multi-step kernel with those summaries folded in (``VectorField.steps``).
     Where the loop has no closed form, warns and returns the reference field.
     """
     from .fastpath import Unsupported, c, namespaces
@@ -159,8 +231,13 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
             ref = lambda dt_, x_, *rest: rk4_step(lambda y: cf(y, *rest, ops=namespaces.FAST_JAX), x_, dt_)  # noqa: E731
             return kern.step(dt, *unpack(x, args), reference=ref)
 
+        steps = None
+        if summary is not None and cf.has_step:
+            info_struct = jax.eval_shape(lambda *a: cf(*a), *_struct(unpack(*example)))[1]
+            steps = _steps_kernel(cf, settings, int(jnp.size(example[0])), info_struct, summary, exact_model)
         return VectorField(fn=lambda x, args: kern(*unpack(x, args)), rate=lambda x, args: kern.first(*unpack(x, args)),
-                           step=step if cf.has_step else None, kind="generated (c)")  # fmt: skip
+                           step=step if cf.has_step else None, kind="generated (c)", steps=steps,
+                           steps_config=summary if steps is not None else None)  # fmt: skip
     if ops is None:
         ops = namespaces.FAST_JAX if jax.default_backend() == "cpu" else namespaces.JAX
     fn = lambda x, args: cf(*unpack(x, args), ops=ops)  # noqa: E731
@@ -168,12 +245,12 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
 
 
 def build_field(system, rhs: str, *, mode, coriolis, correction, exact_model, example, backend="auto",
-                settings: Settings | None = None, log=None) -> VectorField:  # fmt: skip
+                settings: Settings | None = None, log=None, summary=None) -> VectorField:  # fmt: skip
     """``rhs`` = "generated" (default everywhere) or "reference": the field of :func:`generated_field` or
-    :func:`reference_field`."""
+    :func:`reference_field` (``summary``: see generated_field)."""
     if rhs == "reference":
         return reference_field(system, mode=mode, coriolis=coriolis, correction=correction, exact_model=exact_model)
     if rhs != "generated":
         raise ValueError(f"rhs must be one of {RHS_CHOICES}, got {rhs!r}")
     return generated_field(system, mode=mode, coriolis=coriolis, correction=correction, exact_model=exact_model,
-                           example=example, backend=backend, settings=settings, log=log)  # fmt: skip
+                           example=example, backend=backend, settings=settings, log=log, summary=summary)  # fmt: skip

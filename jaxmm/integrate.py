@@ -33,13 +33,20 @@ class VectorField:
     plant, nominal, task)). ``rate(x, args) -> xdot``, if given, must equal ``fn(x, args)[0]``
     (RK4's stages 2-4 call it: a kernel that computes xdot alone). ``step(x, dt, args) ->
     (x_next, info at x)``, if given, is one classical RK4 step equal to :func:`rk4_step` on
-    ``fn`` to rounding (a fused kernel). ``kind`` says what it is (recorded with results).
+    ``fn`` to rounding (a fused kernel). ``steps(x, acc, step, args, dt, t_tail, n, n_intervals, m) -> (x
+    after, acc, xs (m, n_x), taus (m, n_tau))``, if given, runs ``n_intervals`` (<= m; m one of ``steps.rows``)
+    save intervals of ``n`` such steps with :func:`jaxmm.summaries.update` folded in after each step's first
+    stage, in one kernel call, returning each interval's start state and torque (rows past n_intervals zero),
+    for the summary settings ``steps_config`` = (SummaryConfig, singular_tol, frenet_tol) only. ``kind`` says
+    what it is (recorded with results).
     """
 
     fn: Callable
     rate: Callable | None = None
     step: Callable | None = None
     kind: str = "custom"
+    steps: Callable | None = None
+    steps_config: tuple | None = None
 
     def __call__(self, x, args):
         return self.fn(x, args)
@@ -76,15 +83,18 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
     :class:`~jaxmm.diagnostics.Diagnostics` of every step (and the end state).
     With ``summary`` (a :class:`~jaxmm.summaries.SummaryConfig`), a fourth
     item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the
-    decimated trajectory is kept: memory does not grow with ``save_every``.
+    decimated trajectory is kept: memory does not grow with ``save_every``. A field with a multi-step kernel
+    for these summary settings (``field.steps``) runs each save interval in one call.
     """
     cfg = summary or SummaryConfig()
     n_steps = n_save * save_every
     tau_shape = jax.eval_shape(field, x0, args)[1].tau
+    t_tail = cfg.tail_start * n_steps * dt
+    fused = field.steps is not None and field.steps_config == (cfg, singular_tol, frenet_tol)
 
     def upd(acc, k, x, info):
-        return _summ.update(acc, k, x, info, dt=dt, t_tail=cfg.tail_start * n_steps * dt, cfg=cfg,
-                            singular_tol=singular_tol, frenet_tol=frenet_tol)  # fmt: skip
+        return _summ.update(acc, k, x, info, dt=dt, t_tail=t_tail, cfg=cfg, singular_tol=singular_tol,
+                            frenet_tol=frenet_tol)  # fmt: skip
 
     def step(carry, j):
         x, acc, k, tau_saved = carry
@@ -101,7 +111,22 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
         return (x_end, acc, k), (x, tau)
 
     acc0 = _summ.init(tau_shape.shape[0], x0.dtype)
-    (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)
+    if fused:  # many save intervals per kernel call: the same steps and updates as `block`
+        m = max(r for r in field.steps.rows if r <= n_save) if n_save > 1 else 1
+        n_calls = -(-n_save // m)
+
+        def calls(carry, j):
+            x, acc, k = carry
+            n_int = jnp.minimum(m, n_save - j * m).astype(jnp.int32)
+            x_end, acc, xs_j, taus_j = field.steps(x, acc, k, args, dt, t_tail, save_every, n_int, m)
+            return (x_end, acc, k + n_int * save_every), (xs_j, taus_j)
+
+        (xT, acc, k), (xs, taus) = jax.lax.scan(
+            calls, (x0, acc0, jnp.array(0, jnp.int32)), jnp.arange(n_calls, dtype=jnp.int32)
+        )
+        xs, taus = xs.reshape(-1, xs.shape[-1])[:n_save], taus.reshape(-1, taus.shape[-1])[:n_save]
+    else:
+        (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)
     _, infoT = field(xT, args)
     acc = upd(acc, k, xT, infoT)
     xs, taus = jnp.concatenate([xs, xT[None]]), jnp.concatenate([taus, infoT.tau[None]])

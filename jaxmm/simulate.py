@@ -273,8 +273,13 @@ class Simulator:
             self._fields[key] = build_field(self.system, self.rhs, mode=self.mode, coriolis=self.coriolis,
                                             correction=self.correction, exact_model=exact, example=example,
                                             backend=self.backend or "auto", settings=self.settings,
-                                            log=self.log)  # fmt: skip
+                                            log=self.log, summary=self._summary_spec())  # fmt: skip
         return self._fields[key]
+
+    def _summary_spec(self) -> tuple:
+        """(SummaryConfig, singular_tol, frenet_tol): the summaries the rollouts fold in (static)."""
+        o = self._opts
+        return (o["summary"], o["singular_tol"], o["frenet_tol"])
 
     # --- compiled core -------------------------------------------------------------
     def _single(self, field, x0, gains, plant, nominal, task):

@@ -76,11 +76,13 @@ PRELUDE = _kernel_file("prelude.h")
 PRELUDE_HEADER = f"#define BLK {BLK}\n{PRELUDE}\n"
 _HANDLER = string.Template(_kernel_file("handler.c.in"))
 _STEP = string.Template(_kernel_file("step.c.in"))
+_STEPS = string.Template(_kernel_file("steps.c.in"))
 
 _CFUNCS = {
     sp.sin: "vsin", sp.cos: "vcos", sp.tan: "vtan", sp.exp: "vexp", sp.log: "vlog", sp.tanh: "vtanh",
     S.Abs: "vfabs", S.Sqrt: "vsqrt", S.Sign: "vsign", S.Floor: "vfloor", S.Acos: "vacos", S.Asin: "vasin",
-    S.Atan: "vatan", S.Atan2: "vatan2", S.Fmod: "vfmod", S.Max: "vmax", S.Min: "vmin",
+    S.Atan: "vatan", S.Atan2: "vatan2", S.Fmod: "vfmod", S.Max: "vmax", S.Min: "vmin", S.BitOr: "vbitor",
+    S.BitAnd: "vbitand",
 }  # fmt: skip
 _BOOL = (S.Lt, S.Le, S.Gt, S.Ge, S.Eq, S.Ne, S.And, S.Or, S.Not, S.IsFinite)
 
@@ -190,6 +192,35 @@ def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     n_x = _size(out_shapes[0])
     block = _STEP.substitute(name=name, n_in=n_in, n_x=n_x, all=f"{name}_all", first=f"{name}_first")
     return block + _handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
+
+
+def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, upd_in_shapes, upd_out_shapes,
+                 m_rows: int) -> str:  # fmt: skip
+    """C source of ``{name}_ffi``: many RK4 steps per call with the summaries folded in after each step's first
+    stage, over up to ``m_rows`` save intervals (``kernels/steps.c.in``), from the block functions of ``{rhs}``
+    (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`kernel_source`, arguments (x, *args), outputs
+    (xdot, info leaves...)) and ``{upd}`` (the summaries' update: arguments (acc leaves..., step, x, info
+    leaves..., dt, t_tail), outputs the acc leaves).
+
+    The kernel's arguments are (x, acc leaves..., step, args leaves..., dt, t_tail, n, n_intervals); its results
+    (x after the intervals, acc leaves..., xs (m_rows, n_x), taus (m_rows, n_tau)). ``info``'s first leaf must be
+    the applied torque.
+    """
+    n_x = _size(rhs_in_shapes[0])
+    n_args = sum(_size(sh) for sh in rhs_in_shapes[1:])
+    n_rhs_out = sum(_size(sh) for sh in rhs_out_shapes)
+    n_info = n_rhs_out - n_x
+    n_acc = sum(_size(sh) for sh in upd_out_shapes)
+    acc_shapes = list(upd_out_shapes)
+    if sum(_size(sh) for sh in upd_in_shapes) != n_acc + 1 + n_x + n_info + 2:
+        raise ValueError(f"{upd}: its arguments are not (acc, step, x, info, dt, t_tail) of {rhs}")
+    n_tau = _size(rhs_out_shapes[1])
+    block = _STEPS.substitute(name=name, n_x=n_x, n_acc=n_acc, n_args=n_args, n_rhs_out=n_rhs_out, n_info=n_info,
+                              tau_offset=n_x, n_tau=n_tau, m_rows=m_rows, rhs=rhs, upd=upd)  # fmt: skip
+    in_shapes = [rhs_in_shapes[0], *acc_shapes, (), *rhs_in_shapes[1:], (), (), (), ()]
+    out_shapes = [rhs_in_shapes[0], *acc_shapes, (m_rows, n_x), (m_rows, n_tau)]
+    n_in = n_x + n_acc + 1 + n_args + 4
+    return block + _handler(name, n_in, n_x + n_acc + m_rows * (n_x + n_tau), in_shapes, out_shapes)
 
 
 # --- building and loading ---------------------------------------------------------------------------------------

@@ -85,7 +85,8 @@ class ClosedForm:
 
     @property
     def has_c(self) -> bool:
-        """Whether a C kernel exists: every input and output is float64 (no C compiler is needed to know)."""
+        """Whether a C kernel exists: every input and output is float64 (or int32, held as doubles; no C compiler is
+        needed to know)."""
         return self.c_source is not None
 
     @property
@@ -143,7 +144,10 @@ def closed_form(fn, *example_args, name: str = "f", cache_dir: Path | None = Non
     path = Path(cache_dir or ".") / f"{name}_{key}.py"
     arg_names = _arg_names(example_args)
     c_path = path.with_suffix(".c")
-    c_ok = bool(out_leaves) and all(jax.numpy.result_type(v) == np.float64 for v in [*leaves, *out_leaves])
+    # C kernels work on float64 lanes; int32 values (flags, step indices) are held exactly as doubles, but a function
+    # of float32 values has none (its XLA form runs instead)
+    kinds = [jax.numpy.result_type(v) for v in [*leaves, *out_leaves]]
+    c_ok = bool(out_leaves) and all(k in (np.float64, np.int32) for k in kinds) and np.float64 in kinds
     cached = cache_dir is not None and path.exists() and (c_path.exists() or not c_ok)
     source = path.read_text() if cached else None
     c_source = c_path.read_text() if source is not None and c_ok else None

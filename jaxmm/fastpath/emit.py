@@ -21,6 +21,7 @@ _FUNCS = {
     S.Abs: "abs", S.Sqrt: "sqrt", S.Sign: "sign", S.Floor: "floor", S.Acos: "arccos", S.Asin: "arcsin",
     S.Atan: "arctan", S.Atan2: "arctan2", S.Fmod: "fmod", S.Max: "maximum", S.Min: "minimum", S.Select: "where",
     S.And: "logical_and", S.Or: "logical_or", S.Not: "logical_not", S.IsFinite: "isfinite",
+    S.BitOr: "bitor", S.BitAnd: "bitand",
 }  # fmt: skip
 _CMP = {S.Lt: "<", S.Le: "<=", S.Gt: ">", S.Ge: ">=", S.Eq: "==", S.Ne: "!="}
 

@@ -101,3 +101,73 @@ def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> K
     lib = c.build(form.c_source, form.name, directory, cc)
     kinds = ("all", "first", "step") if form.has_step else ("all", "first")
     return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds})
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StepsKernel:
+    """Many RK4 steps per call with the summaries folded in, over up to ``m_rows`` save intervals
+    (:func:`jaxmm.fastpath.c.steps_source`).
+
+    ``rhs``: the closed loop's closed form (arguments (x, *args)); ``upd``: the summaries update's (arguments
+    (acc, step, x, info, dt, t_tail), outputs acc); ``target``: the registered FFI target.
+    """
+
+    rhs: ClosedForm
+    upd: ClosedForm
+    target: str
+    m_rows: int
+
+    def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference):
+        """``n_intervals`` (<= m_rows, may be traced) save intervals of ``n`` (static) steps from ``x``.
+
+        Returns (x after them, acc after folding every step's start, xs (m_rows, n_x): x at each interval's
+        start, taus (m_rows, n_tau): the torque there; rows past n_intervals are zero). ``args`` are the rhs
+        form's arguments after the state; ``acc`` the update's accumulator pytree (its int32 leaves travel as
+        doubles). ``reference(x, acc, step, args, dt, t_tail, n_intervals)`` computes the same in JAX: its JVP
+        is this function's.
+        """
+        acc_leaves, acc_tree = jax.tree_util.tree_flatten(acc)
+        arg_leaves, args_tree = jax.tree_util.tree_flatten(args)
+        n_acc, n_args = len(acc_leaves), len(arg_leaves)
+        dtypes = [jnp.result_type(a) for a in acc_leaves]
+        n_x, n_tau = self.rhs.in_shapes[0][0], self.rhs.out_shapes[1][0]
+        shapes = [(n_x,), *[jnp.shape(a) for a in acc_leaves], (self.m_rows, n_x), (self.m_rows, n_tau)]
+        call = jax.ffi.ffi_call(self.target, [jax.ShapeDtypeStruct(s, jnp.float64) for s in shapes],
+                                vmap_method="expand_dims")  # fmt: skip
+
+        def jax_leaves(*ls):
+            x_, a_, st_ = ls[0], ls[1 : 1 + n_acc], ls[1 + n_acc]
+            ar_ = jax.tree_util.tree_unflatten(args_tree, ls[2 + n_acc : 2 + n_acc + n_args])
+            dt_, tt_, ni_ = ls[2 + n_acc + n_args :]
+            a_ = jax.tree_util.tree_unflatten(acc_tree, [v.astype(d) for v, d in zip(a_, dtypes, strict=True)])
+            xe, ae, xs, taus = reference(x_, a_, st_.astype(jnp.int32), ar_, dt_, tt_, ni_.astype(jnp.int32))
+            return (xe, *[v.astype(jnp.float64) for v in jax.tree_util.tree_leaves(ae)], xs, taus)
+
+        @jax.custom_jvp
+        def f(*ls):
+            *rest, ni_ = ls
+            return tuple(call(*rest, jnp.asarray(float(n), jnp.float64), ni_))
+
+        f.defjvp(lambda primals, tangents: (f(*primals), jax.jvp(jax_leaves, primals, tangents)[1]))
+        f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+        ins = [f64(x), *map(f64, acc_leaves), f64(step), *map(f64, arg_leaves), f64(dt), f64(t_tail),
+               f64(n_intervals)]  # fmt: skip
+        outs = f(*ins)
+        acc_out = [v.astype(d) for v, d in zip(outs[1 : 1 + n_acc], dtypes, strict=True)]
+        return outs[0], jax.tree_util.tree_unflatten(acc_tree, acc_out), outs[-2], outs[-1]
+
+
+def build_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, m_rows: int = 1):
+    """Build (or load) the multi-step kernel of ``rhs`` (a closed loop's closed form) and ``upd`` (its summaries'
+    update) for up to ``m_rows`` save intervals per call, in ``directory``, and register it (a StepsKernel).
+    Raises :class:`jaxmm.fastpath.c.BuildError` as build_kernels."""
+    if not (rhs.has_c and upd.has_c):
+        raise c.BuildError(f"{rhs.name}/{upd.name}: no C kernel (an input or output is not float64 or int32)")
+    name = f"{rhs.name}__{upd.name}_steps{m_rows}"
+    source = (
+        rhs.c_source
+        + upd.c_source
+        + c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes, upd.out_shapes, m_rows)
+    )
+    lib = c.build(source, name, directory, cc)
+    return StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m_rows)

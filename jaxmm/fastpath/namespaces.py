@@ -19,10 +19,18 @@ _NAMES = ("sin", "cos", "tan", "exp", "log", "tanh", "abs", "sign", "floor", "ar
           "arctan2", "maximum", "minimum", "where", "logical_and", "logical_or", "logical_not", "isfinite",
           "sqrt", "power")  # fmt: skip
 
+
+def _bit(xp, op):
+    """A bit operation on integer-valued inputs (flag masks; the generated code may hold them as floats)."""
+    return lambda a, b: op(xp.asarray(a).astype(xp.int32), xp.asarray(b).astype(xp.int32))
+
+
 # fmod is C fmod (lax.rem's sign convention); jnp.fmod also takes a Python float against a float32 array
-JAX = types.SimpleNamespace(**{n: getattr(jnp, n) for n in _NAMES}, fmod=jnp.fmod, nan=np.nan, inf=np.inf)
+JAX = types.SimpleNamespace(**{n: getattr(jnp, n) for n in _NAMES}, fmod=jnp.fmod, nan=np.nan, inf=np.inf,
+                            bitor=_bit(jnp, jnp.bitwise_or), bitand=_bit(jnp, jnp.bitwise_and))  # fmt: skip
 
 FAST_JAX = types.SimpleNamespace(**vars(JAX))
 FAST_JAX.sin, FAST_JAX.cos, FAST_JAX.arctan2 = fastmath.sin, fastmath.cos, fastmath.atan2
 
-NUMPY = types.SimpleNamespace(**{n: getattr(np, n) for n in _NAMES}, fmod=np.fmod, nan=np.nan, inf=np.inf)
+NUMPY = types.SimpleNamespace(**{n: getattr(np, n) for n in _NAMES}, fmod=np.fmod, nan=np.nan, inf=np.inf,
+                              bitor=_bit(np, np.bitwise_or), bitand=_bit(np, np.bitwise_and))  # fmt: skip

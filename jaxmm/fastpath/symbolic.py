@@ -127,6 +127,9 @@ Floor = _op("Floor", math.floor)
 # opaque, the generated code also takes the square roots the traced function takes.
 Sqrt = _op("Sqrt", lambda a: math.sqrt(a) if a >= 0 else math.nan)
 IsFinite = _predicate("IsFinite", math.isfinite)
+# Integer bit operations (flag masks): their values are integers held exactly (the C kernels keep them as doubles).
+BitOr = _op("BitOr", lambda a, b: int(a) | int(b))
+BitAnd = _op("BitAnd", lambda a, b: int(a) & int(b))
 
 
 def number(v):
@@ -271,8 +274,10 @@ def _integer_pow(x, *, y):
     return np.vectorize(lambda a: a**y, otypes=[object])(x)
 
 
-def _convert(x, *, new_dtype, **_):
+def _convert(x, *, new_dtype, _src_kind="f", **_):
     kind = np.dtype(new_dtype).kind
+    if kind in "iu" and _src_kind in "iu":  # integer to integer (int32 step indices, flag masks): the same value
+        return x
     if kind == "b":
         return np.vectorize(lambda a: Ne(a, 0), otypes=[object])(x)
 
@@ -427,6 +432,12 @@ def _sort(*operands, dimension, num_keys, **_):
 
 _max = np.vectorize(lambda a, b: Max(a, b), otypes=[object])
 _min = np.vectorize(lambda a, b: Min(a, b), otypes=[object])
+_or = np.vectorize(lambda a, b: Or(a, b), otypes=[object])
+_and = np.vectorize(lambda a, b: And(a, b), otypes=[object])
+_bitor = np.vectorize(lambda a, b: BitOr(a, b), otypes=[object])
+_bitand = np.vectorize(lambda a, b: BitAnd(a, b), otypes=[object])
+# Primitives whose meaning depends on the dtype: logical on booleans, bitwise on integers.
+_INTEGER_RULES = {"or": _binary(BitOr), "and": _binary(BitAnd), "reduce_or": None, "reduce_and": None}
 
 RULES = {
     "neg": _unary(lambda a: -a),
@@ -491,6 +502,8 @@ RULES = {
     "reduce_max": _reduce(_max),
     "reduce_min": _reduce(_min),
     "reduce_prod": _reduce(lambda a, b: a * b),
+    "reduce_or": _reduce(_or),
+    "reduce_and": _reduce(_and),
     "sort": _sort,
     "copy": lambda x: x,
     "copy_p": lambda x: x,
@@ -544,6 +557,13 @@ def _eval(jaxpr, consts, args):
             outs = [_LazyLU()] * len(eqn.outvars)
         elif name == "custom_linear_solve":
             outs = _linear_solve(params, ins)
+        elif name in _INTEGER_RULES and np.issubdtype(eqn.outvars[0].aval.dtype, np.integer):
+            rule = _INTEGER_RULES[name] or _reduce(_bitor if name == "reduce_or" else _bitand)
+            res = rule(*ins, **params)
+            outs = [res]
+        elif name == "convert_element_type":
+            res = _convert(*ins, **params, _src_kind=np.dtype(eqn.invars[0].aval.dtype).kind)
+            outs = [res]
         elif name in RULES:
             res = RULES[name](*ins, **params)
             outs = res if eqn.primitive.multiple_results else [res]

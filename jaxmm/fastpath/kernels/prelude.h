@@ -32,6 +32,13 @@ JM_INLINE vd vmax(vd a, vd b) { return vsel((a > b) | (a != a), a, b); }  /* NaN
 JM_INLINE vd vmin(vd a, vd b) { return vsel((a < b) | (a != a), a, b); }
 JM_INLINE vd vsign(vd x) { return vsel(x > 0.0, VD(1.0), vsel(x < 0.0, VD(-1.0), x)); }
 JM_INLINE vl visfinite(vd x) { return (x - x) == 0.0; }
+/* Bit operations on integer values held as doubles (flag masks): exact below 2^53. */
+JM_INLINE vd vbitor(vd a, vd b) {
+  return __builtin_convertvector(__builtin_convertvector(a, vl) | __builtin_convertvector(b, vl), vd);
+}
+JM_INLINE vd vbitand(vd a, vd b) {
+  return __builtin_convertvector(__builtin_convertvector(a, vl) & __builtin_convertvector(b, vl), vd);
+}
 JM_INLINE vd vpowi(vd x, int n) { vd r = VD(1.0); for (int i = 0; i < n; i++) r *= x; return r; }
 JM_INLINE vd vfmod(vd a, vd b) {  /* C fmod (= lax.rem) for moderate quotients, without libm */
   vd q = vtrunc(a / b), r = a - q * b;

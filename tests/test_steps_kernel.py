@@ -1,0 +1,102 @@
+"""The multi-step C kernel (many RK4 steps per call, the summaries folded in, generated from jaxmm.summaries.update)
+against the per-step path it replaces (one fused RK4 step per call, the summaries in XLA).
+
+Both run the same generated right-hand side, so they must agree to rounding: states, torques and every metric to
+1e-12 (observed: bit for bit except the tail-rate fit's log sums), flags and outcome codes exactly.
+"""
+
+import dataclasses
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxmm
+from jaxmm.fastpath import c as C
+from jaxmm.integrate import VectorField
+from jaxmm.runtime import Settings
+from jaxmm.summaries import SummaryConfig
+
+SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_steps_")))
+pytestmark = pytest.mark.skipif(C.probe(SETTINGS.closed_form_dir) is not None, reason="no working C compiler")
+
+
+def _per_step(sim):
+    """``sim`` with its fields stripped of the multi-step kernel: the per-step path."""
+    sim._fields = {k: VectorField(fn=f.fn, rate=f.rate, step=f.step, kind=f.kind) for k, f in sim._fields.items()}
+    return sim
+
+
+def _rel(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    same = (np.isnan(a) & np.isnan(b)) | (np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b)))
+    with np.errstate(invalid="ignore"):
+        return float(np.max(np.where(same, 0.0, np.abs(a - b) / (1.0 + np.abs(a)))))
+
+
+def _compare(sim_kw, run_kw, name):
+    fused = jaxmm.Simulator(name, settings=SETTINGS, **sim_kw)
+    plain = jaxmm.Simulator(name, settings=SETTINGS, **sim_kw)
+    plain.field(*plain.prepare(**run_kw)[:2])
+    a = fused.run(**run_kw)
+    assert fused.field(*fused.prepare(**run_kw)[:2]).steps is not None  # the kernel ran
+    b = _per_step(plain).run(**run_kw)
+    assert plain.field(*plain.prepare(**run_kw)[:2]).steps is None
+    assert _rel(a.state, b.state) < 1e-12 and _rel(a.tau, b.tau) < 1e-12
+    for key, v in a.summary.items():
+        if np.issubdtype(np.asarray(v).dtype, np.integer):
+            np.testing.assert_array_equal(v, b.summary[key], err_msg=key)
+        else:
+            assert _rel(v, b.summary[key]) < 1e-12, key
+    for f in dataclasses.fields(a.diagnostics):
+        np.testing.assert_array_equal(getattr(a.diagnostics, f.name), getattr(b.diagnostics, f.name), f.name)
+    return a
+
+
+@pytest.mark.parametrize(
+    "name,mode", [("nhnh", "dynamic"), ("nhh", "dynamic"), ("nhh", "kinematic"), ("nhnh", "kinematic")]
+)
+def test_kernel_equals_the_per_step_path(name, mode):
+    """A trajectory of 150 save points (three kernel calls of up to 64 intervals, the last one partial), a batch
+    that is not a whole number of vector blocks, under model mismatch (the plant heavier than its model)."""
+    S = jaxmm.get_system(name)
+    x0 = np.asarray(S.paper_state()) + np.random.default_rng(3).normal(0.0, 0.05, (5, S.n_x))
+    plant = dataclasses.replace(S.Params(), m_p=12.0)
+    res = _compare(dict(t_final=0.3, dt=1e-3, mode=mode, save_dt=2e-3), dict(x0=x0, plant=plant), name)
+    assert res.state.shape == (5, 151, S.n_x)
+
+
+def test_kernel_equals_the_per_step_path_for_summaries_only():
+    """A sweep's rollouts: start and end states only, all steps in one call per rollout; a flagged rollout too
+    (K2 = 1e5 at this step: numerically unresolved) so the flag and outcome codes are exercised."""
+    S = jaxmm.NHNH
+    gains = jaxmm.stack([S.paper_gains(), dataclasses.replace(S.paper_gains(), K2=1e5)])
+    res = _compare(dict(t_final=0.5, dt=1e-3), dict(gains=gains), "nhnh")
+    assert res.state.shape == (2, 2, S.n_x)
+    assert list(np.asarray(res.summary["outcome"])) != [0, 0]
+
+
+def test_kernel_derivative_is_the_per_step_paths():
+    """jax.jvp through a rollout on the kernel equals that on the per-step path (the kernel's JVP is the JAX form's
+    rollout): differentiation of Simulator-style rollouts keeps working on the default path."""
+    S = jaxmm.NHH
+    # kinematic mode and one save interval keep the JAX form's JVP (compiled for the check) small
+    sim = jaxmm.Simulator("nhh", t_final=0.02, dt=1e-3, mode="kinematic", settings=SETTINGS)
+    args, axes, _ = sim.prepare()
+    field = sim.field(args, axes)
+    plain = VectorField(fn=field.fn, rate=field.rate, step=field.step, kind=field.kind)
+    a = (args["gains"], args["plant"], args["nominal"], args["task"])
+    kw = dict(dt=jnp.asarray(1e-3), n_save=1, save_every=20, summary=SummaryConfig())
+
+    def end_error(f, k3):
+        g = dataclasses.replace(a[0], k3=k3)
+        xs, _, _, m = jaxmm.rollout(f, jnp.asarray(args["x0"]), (g, *a[1:]), **kw)
+        return xs[-1].sum() + m["peak_error"].sum()
+
+    v1, t1 = jax.jvp(lambda k: end_error(field, k), (1.0,), (1.0,))
+    v2, t2 = jax.jvp(lambda k: end_error(plain, k), (1.0,), (1.0,))
+    assert _rel(v1, v2) < 1e-12 and _rel(t1, t2) < 1e-10 and abs(float(t2)) > 1e-6
+    assert S.n_x == args["x0"].shape[-1]
