@@ -3,11 +3,15 @@
     .venv/bin/python benchmarks/floor.py --systems nhh,nhnh --modes dynamic,kinematic --steps 2000 \
         --batch 4096 --threads 2 [--reps 3] [--floor-steps 20000] [--order blocks] [--json PATH]
 
+A tiny smoke run: ``benchmarks/floor.py --systems nhh --modes kinematic --steps 10 --batch 8 --threads 2 --reps 1
+--floor-steps 10 --check-steps 10``.
+
 What the performance issue calls the floor: "the same formulas in plain C, RK4, -O3 -ffast-math, vector
 sin/cos, 2 OpenMP threads, no summaries". For each system and mode this takes the generated C block
 function that computes xdot alone (exact model, christoffel Coriolis factorisation, correction on: the
-configuration ``Simulator(fast=True)`` runs; see :func:`generated_c`, the one place that touches jaxmm's
-code generator), appends a ``main`` of its own (:data:`MAIN`) and compiles it with
+configuration ``Simulator()`` runs by default; see :func:`generated_c`, the one place that touches jaxmm's
+generated path, :func:`jaxmm.fields.closed_form_of` and :mod:`jaxmm.fastpath.c`), appends a ``main`` of
+its own (:data:`MAIN`) and compiles it with
 ``cc -O3 -ffast-math -march=native -fopenmp``. The program fills the lane-invariant inputs (paper gains,
 parameters and paths) once, starts ``--batch`` rollouts at the paper state plus a deterministic
 perturbation (uniform, width 1e-2; in kinematic mode the velocities then set to zeta_r, as a rollout does)
@@ -24,9 +28,13 @@ restarting from the same states):
 - the batch-1 floor: us per RK4 step of one BLK-rollout vector on one thread (batch BLK, ``--floor-steps``
   steps): what one rollout costs at least when nothing else can fill the vector;
 - a correctness check: the end state after ``--check-steps`` steps at dt = 1e-3 of the first BLK
-  rollouts against ``jaxmm.Simulator(..., fast=True)`` from the same initial states (its C kernels, -O2
-  without -ffast-math): max abs difference and max over rollouts of max|diff| / max|reference| (rounding
-  only: measured 1e-17 to 2e-15).
+  rollouts against ``jaxmm.Simulator(...)`` (the generated right-hand side, backend ``auto``) from the same
+  initial states (its C kernels where a compiler works, -O2 without -ffast-math): max abs difference and
+  max over rollouts of max|diff| / max|reference| (rounding only: measured 1e-17 to 2e-15).
+
+jaxmm's settings (the closed-form cache directory, the kernels' compiler) come from the environment
+(``jaxmm.Settings.from_env()``: ``JAXMM_CACHE_DIR``, ``JAXMM_CC``/``CC``); the floor program itself is
+compiled with ``$CC`` (else ``cc``).
 """
 
 from __future__ import annotations
@@ -61,20 +69,21 @@ class Generated(NamedTuple):
 
 def generated_c(system_name: str, mode: str) -> Generated:
     """The adapter: every use of jaxmm's internals (closed form, C printer, prelude) is here, so that a
-    change to the codegen API is fixed in one place."""
+    change to the generated path's API is fixed in one place."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    from jaxmm.codegen import c
-    from jaxmm.systems.closed_form import derive
 
     import jaxmm
+    from jaxmm import fields
+    from jaxmm.fastpath import c
 
     S = jaxmm.get_system(system_name)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
     x0 = jnp.asarray(S.paper_state())
-    cf = derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True, example=(x0, g, p, p, t))
+    cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                               example=(x0, (g, p, p, t)), settings=jaxmm.Settings.from_env())  # fmt: skip
     if cf.c_source is None:
         raise SystemExit(f"{system_name} {mode}: no C kernel")
     block = f"{cf.name}_first_block"  # xdot only (the "all" block adds torque, diagnostics, stiffness)
@@ -283,12 +292,15 @@ def initial_states(gen: Generated, batch: int) -> np.ndarray:
 
 
 def reference_end(system_name, mode, x0s, steps, dt):
-    """End states of ``jaxmm.Simulator(fast=True)`` (public API; the C fast path, -O2, no -ffast-math)."""
+    """End states of ``jaxmm.Simulator(...)`` (public API; the generated rhs on backend auto: the C kernels,
+    -O2, no -ffast-math, where a compiler works), its step and what ran (``Result.field_kind``)."""
     import jaxmm
 
-    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, fast=True)
+    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, rhs="generated", backend="auto",
+                          settings=jaxmm.Settings.from_env())  # fmt: skip
     assert sim.n_steps == steps, (sim.n_steps, steps)
-    return np.asarray(sim.run(x0=x0s).state)[:, -1, :], sim.dt, sim.fast
+    res = sim.run(x0=x0s)
+    return np.asarray(res.state)[:, -1, :], sim.dt, res.field_kind
 
 
 def one(system_name, mode, a, directory):
@@ -372,7 +384,7 @@ def main():
                       f"| {r['derive_s']:.1f} | {r['compile_s']:.1f} |", flush=True)  # fmt: skip
     if a.check_steps:
         print(f"\ncheck: end states after {a.check_steps} steps at dt = 1e-3 of the first {results[0]['blk']} "
-              f"rollouts vs jaxmm.Simulator(fast=True) (backend {results[0]['check_backend']}); "
+              f"rollouts vs jaxmm.Simulator() ({results[0]['check_backend']}); "
               "max over rollouts of max|diff| / max|reference|")  # fmt: skip
     print("closed form s: the adapter (derivation or disk-cache load; the first row includes importing jax)")
     print("CPU share: CPU seconds / (wall seconds x threads) of the best run (< 1: threads waited for a core)")

@@ -2,11 +2,16 @@
 
     .venv/bin/python benchmarks/kernel_cost.py [--systems nhnh,nhh] [--modes dynamic] [--blocks 1024] [--reps 50]
 
-For each configuration: derive the closed loop (paper gains, parameters and paths; exact model), take its
-C source (:attr:`jaxmm.codegen.ClosedForm.c_source`, the kernels ``Simulator(fast=True)`` runs), append a
-``main`` that times the block functions on ``--blocks`` blocks of 4 rollouts (states = the paper start +
-uniform noise of width 1e-2; the other inputs at their paper values) and compile it with the flags of
-:mod:`jaxmm.codegen.c` (``-shared -fPIC`` dropped). Reports the best of ``--reps`` passes, us per rollout:
+A tiny smoke run: ``benchmarks/kernel_cost.py --systems nhh --modes kinematic --blocks 16 --reps 2``.
+
+For each configuration: derive the closed loop (paper gains, parameters and paths; exact model;
+:func:`jaxmm.fields.closed_form_of`), take its C source (:attr:`jaxmm.fastpath.ClosedForm.c_source`, the
+kernels ``Simulator()`` runs on its default backend, C), append a ``main`` that times the block functions
+on ``--blocks`` blocks of 4 rollouts (states = the paper start + uniform noise of width 1e-2; the other
+inputs at their paper values) and compile it after :data:`jaxmm.fastpath.c.PRELUDE_HEADER` with the flags
+of :mod:`jaxmm.fastpath.c` (``-shared -fPIC`` dropped). Settings (cache directory, C compiler) come from
+the environment (``jaxmm.Settings.from_env()``: ``JAXMM_CACHE_DIR``, ``JAXMM_CC``/``CC``). Reports the best
+of ``--reps`` passes, us per rollout:
 
 - ``all``: every output (xdot, torque, diagnostics, Lyapunov function, stiffness estimate): RK4 stage 1;
 - ``first``: xdot alone: RK4 stages 2-4;
@@ -73,15 +78,17 @@ def one(system_name, mode, blocks, reps, dt=1e-3):
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
-    from jaxmm.codegen import c
-    from jaxmm.systems.closed_form import derive
 
     import jaxmm
+    from jaxmm import fields
+    from jaxmm.fastpath import c
 
+    settings = jaxmm.Settings.from_env()
     S = jaxmm.get_system(system_name)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
     x0 = jnp.asarray(S.paper_state())
-    cf = derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True, example=(x0, g, p, p, t))
+    cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                               example=(x0, (g, p, p, t)), settings=settings)  # fmt: skip
     if not cf.has_step:
         raise SystemExit(f"{system_name} {mode}: no C step kernel")
     vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
@@ -89,7 +96,7 @@ def one(system_name, mode, blocks, reps, dt=1e-3):
         N_IN=len(vals), BASE=", ".join(repr(float(v)) for v in vals), NB=blocks, REPS=reps, NX=x0.size, DT=repr(dt),
         N_OUT=sum(int(np.prod(s)) for s in cf.out_shapes), NAME=cf.name,
     )  # fmt: skip
-    cc = c.compiler()
+    cc = c.compiler(settings.cc)
     if cc is None:
         raise SystemExit("no C compiler (set JAXMM_CC or CC)")
     flags = [f for f in c._FLAGS if f not in ("-fPIC", "-shared")]

@@ -4,25 +4,42 @@ Command that produced BENCHMARKS.md (see there for the exact invocations and the
 
     .venv/bin/python benchmarks/throughput.py --steps 100 --batches 1,256,4096 --repeats 3 \\
         --systems nhnh,nhh --modes dynamic,kinematic --dtypes float64,float32 \\
-        --impls reference,fast --devices 1,2 [--baselines] [--baseline-batches 256,4096] \\
+        --impls reference,generated --devices 1,2 [--baselines] [--baseline-batches 256,4096] \\
         [--warm-cache] [--child-timeout 300] [--retries 0] [--out FILE.json]
+
+A tiny smoke run (seconds of work plus the derivations, which are cached under ``$JAXMM_CACHE_DIR``):
+
+    .venv/bin/python benchmarks/throughput.py --steps 5 --batches 8 --repeats 1 --systems nhh \\
+        --modes kinematic --dtypes float64 --impls reference,generated,generated-xla --devices 1,2
 
 Each configuration runs in a fresh subprocess (so compile time and peak
 resident memory are its own). ``--devices N`` runs that subprocess with
-``JAXMM_HOST_DEVICES=N`` (jaxmm.host_devices: N XLA host devices, the batch
-sharded over them), so 1 = one core, 2 = both cores. ``--impls``: ``reference``
-= the autodiff right-hand side, ``fast`` = ``Simulator(fast=True)``, the
-generated closed form on its default backend (the C kernel where a compiler
-exists), ``fast-xla`` = ``Simulator(fast="xla")``, the generated closed form as
-JAX code compiled by XLA; each row records the backend that ran. Implementations and device counts of one configuration
+``JAXMM_HOST_DEVICES=N``, which the subprocess passes to
+``jaxmm.use_host_devices(N)`` before any JAX computation (N XLA host devices,
+the batch sharded over them), so 1 = one core, 2 = both cores. ``--impls``:
+
+- ``reference``: ``Simulator(rhs="reference")``, the autodiff right-hand side;
+- ``generated``: ``Simulator()`` (``rhs="generated"``, ``backend="auto"``), the
+  generated closed form on its default backend (the C kernels where a compiler
+  works, CPU and float64; else generated XLA code);
+- ``generated-xla``: ``Simulator(backend="xla")``, the generated closed form as JAX
+  code compiled by XLA;
+- ``generated-c``: ``Simulator(backend="c")``, the C kernels or an error.
+
+The names of earlier sessions still work (``fast`` = ``generated``, ``fast-xla`` =
+``generated-xla``, ``fast-c`` = ``generated-c``) and are recorded under the new names.
+Each row records what ran (``Simulator.rhs_kind`` as ``rhs_kind``, the result's
+``field_kind``, and the backend). Implementations and device counts of one configuration
 run back to back. Timing: compile time = first call minus the median steady
-call (for ``fast`` the closed-form derivation, or its load from the disk cache,
+call (for the generated impls the closed-form derivation, or its load from the disk cache,
 is timed separately as ``derive_s``); throughput = median of ``--repeats``
 steady calls, as microseconds per rollout-step and rollout-steps per second.
 Each row records the device platform and kind, the device count and
-``os.getloadavg()`` before and after.
+``os.getloadavg()`` before and after. Settings (cache directory, C compiler) come
+from the environment (``jaxmm.Settings.from_env()``: ``JAXMM_CACHE_DIR``,
+``JAXMM_CC``/``CC``).
 
-``--warm-cache`` (fast, batch > 1 only) reruns each fast configuration in a
+``--warm-cache`` (``generated``, batch > 1 only) reruns each generated configuration in a
 second fresh subprocess sharing a fresh JAX persistent compilation cache
 (``jax_compilation_cache_dir``, min compile time 0) and a fresh
 ``$JAXMM_CACHE_DIR``: the first process pays derivation + XLA compile cold, the
@@ -37,19 +54,21 @@ second loads both from disk.
   right-hand side; time per step-equivalent = wall / (rollouts * steps);
 - NumPy-vectorised fixed-step RK4 over the batch, generated NumPy right-hand side;
 - diffrax ``diffeqsolve`` (``RK4()``, constant step dt, ``SaveAt(t1=True)``),
-  vmapped over the batch, jitted, on the project's closed-form right-hand side
-  (xdot only: ``rate``; ``fast`` = the C kernel, ``fast-xla`` = XLA) and on the
-  reference right-hand side, on 1 and 2 host devices (batch split with
-  shard_map, as Simulator splits it).
+  vmapped over the batch, jitted, on the project's generated right-hand side
+  (xdot only: the field's ``rate``; ``--baseline-rhs``: ``generated`` = the default
+  backend, the C kernel, ``generated-xla`` = XLA) and on the reference right-hand
+  side, on 1 and 2 host devices (batch split with shard_map, as Simulator splits it).
+  Skipped with a note when diffrax is not installed.
 
 It also reports float32 against float64 end-state differences for the same
-rollouts (max over the batch and the state), fast against reference and 1
+rollouts (max over the batch and the state), generated against reference and 1
 against 2 devices. Results print as Markdown tables and, with ``--out``, as JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import resource
@@ -65,18 +84,39 @@ _TMP = None  # folder the children write end states to
 CHILD_TIMEOUT = 300  # seconds per subprocess (--child-timeout)
 RETRIES = 0  # extra attempts after a timeout (--retries)
 
+# --impls: name -> (Simulator's rhs, its backend); earlier sessions' names map onto these
+IMPLS = {"reference": ("reference", "auto"), "generated": ("generated", "auto"),
+         "generated-xla": ("generated", "xla"), "generated-c": ("generated", "c")}  # fmt: skip
+# --baseline-rhs (diffrax): name -> backend of the generated field, None = the autodiff reference
+BASELINE_RHS = {"generated": "auto", "generated-xla": "xla", "generated-c": "c", "reference": None}
+OLD_NAMES = {"fast": "generated", "fast-xla": "generated-xla", "fast-c": "generated-c"}
+
+
+def _names(arg, known, flag):
+    """A comma-separated list of impl names, earlier sessions' names translated; SystemExit on an unknown one."""
+    out = [OLD_NAMES.get(n, n) for n in arg.split(",") if n]
+    bad = [n for n in out if n not in known]
+    if bad:
+        raise SystemExit(f"{flag}: unknown {', '.join(bad)}; expected {', '.join(known)} (or {', '.join(OLD_NAMES)})")
+    return out
+
 
 def _setup(dtype, jax_cache=None):
+    """JAX set up for one child process: host devices first (before any JAX computation; the count from
+    $JAXMM_HOST_DEVICES, which _run_child sets, else one per core), then x64 and the compilation cache.
+    Returns (jax, jaxmm.Settings from the environment)."""
     import jax
 
-    import jaxmm  # noqa: F401  (sets the host-device flag before the CPU backend starts)
+    import jaxmm
 
+    settings = jaxmm.Settings.from_env()
+    jaxmm.use_host_devices(settings.host_devices, xla_flags=settings.xla_flags)
     jax.config.update("jax_enable_x64", dtype == "float64")
     if jax_cache:
         jax.config.update("jax_compilation_cache_dir", jax_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    return jax
+    return jax, settings
 
 
 def _device_info(jax):
@@ -96,24 +136,26 @@ def _batch_x0(system, B, dtype, seed=0):
 
 
 def bench_one(system_name, mode, B, dtype, steps, repeats, impl, save, dt=1e-3, jax_cache=None):
-    jax = _setup(dtype, jax_cache)
+    jax, settings = _setup(dtype, jax_cache)
     import jaxmm
+    from jaxmm import fields
 
     load0 = os.getloadavg()
-    fast = {"reference": False, "fast": True, "fast-xla": "xla", "fast-c": "c"}[impl]
-    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype, fast=fast)
+    rhs, backend = IMPLS[OLD_NAMES.get(impl, impl)]
+    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype, rhs=rhs, backend=backend,
+                          settings=settings, log=None)  # fmt: skip
     S = sim.system
     x0 = _batch_x0(S, B, dtype) if B > 1 else np.asarray(S.paper_state(), dtype)
     derive_s = 0.0
-    if fast:
-        from jaxmm.systems.closed_form import derive
-
+    if rhs == "generated":
+        # the derivation (or its disk-cache load) alone; sim.run below finds it in the process's cache
         t = sim.templates()
         cast = lambda tree: jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), tree)  # noqa: E731
         t0 = time.perf_counter()
-        derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-               example=(x0.reshape(-1, S.n_x)[0], cast(t["gains"]), cast(t["plant"]), cast(t["plant"]),
-                        cast(t["task"])))  # fmt: skip
+        fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                              example=(x0.reshape(-1, S.n_x)[0], (cast(t["gains"]), cast(t["plant"]),
+                                                                  cast(t["plant"]), cast(t["task"]))),
+                              settings=settings)  # fmt: skip
         derive_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     r = sim.run(x0=x0)
@@ -127,21 +169,21 @@ def bench_one(system_name, mode, B, dtype, steps, repeats, impl, save, dt=1e-3, 
     np.save(save, np.asarray(r.state[..., -1, :], np.float64))
     med = statistics.median(times)
     us = med / (B * sim.n_steps) * 1e6
-    return dict(kind="jaxmm", system=system_name, mode=mode, batch=B, dtype=dtype, impl=impl, backend=sim.fast,
-                steps=sim.n_steps,
+    return dict(kind="jaxmm", system=system_name, mode=mode, batch=B, dtype=dtype, impl=OLD_NAMES.get(impl, impl),
+                backend=sim.backend, rhs_kind=sim.rhs_kind, field_kind=r.field_kind, steps=sim.n_steps,
                 compile_s=first - med, derive_s=derive_s, median_s=med, times_s=times, us_per_rollout_step=us,
                 rollout_steps_per_s=1e6 / us, peak_rss_mb=_rss_mb(), n_traces=sim.n_traces,
                 load_before=load0, load_after=os.getloadavg(), jax_cache=bool(jax_cache), save=save,
                 **_device_info(jax))  # fmt: skip
 
 
-def _loop(system_name, mode, dtype="float64", dt=1e-3, steps=100):
+def _loop(system_name, mode, settings, dtype="float64", dt=1e-3, steps=100):
     """The Simulator's closed loop as plain values: (sim, gains, plant, task) as NumPy trees."""
     import jax
 
     import jaxmm
 
-    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype)
+    sim = jaxmm.Simulator(system_name, t_final=steps * dt, dt=dt, mode=mode, dtype=dtype, settings=settings)
     t = jax.tree_util.tree_map(lambda a: np.asarray(a, dtype), sim.templates())
     return sim, t["gains"], t["plant"], t["task"]
 
@@ -155,25 +197,26 @@ def _start_states(S, B, g, p, task, mode):
     return np.asarray(f(x0))
 
 
-def _numpy_rhs(S, mode, g, p, task, x_example):
-    from jaxmm.codegen import namespaces
-    from jaxmm.systems.closed_form import derive
+def _numpy_rhs(S, mode, g, p, task, x_example, settings):
+    from jaxmm import fields
+    from jaxmm.fastpath import namespaces
 
-    cf = derive(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                example=(x_example, g, p, p, task))  # fmt: skip
+    cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                               example=(x_example, (g, p, p, task)), settings=settings)  # fmt: skip
+    # exact model: the closed form takes (x, gains, nominal, task)
     return lambda x: cf(x, g, p, task, ops=namespaces.NUMPY)[0]  # x (n_x,) or (batch, n_x)
 
 
 def bench_scipy(system_name, mode, steps, n_rollouts=3, dt=1e-3, rhs="numpy"):
-    jax = _setup("float64")
+    jax, settings = _setup("float64")
     from scipy.integrate import solve_ivp
 
     load0 = os.getloadavg()
-    sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
+    sim, g, p, task = _loop(system_name, mode, settings, dt=dt, steps=steps)
     S = sim.system
     xs = _start_states(S, n_rollouts, g, p, task, mode)
     if rhs == "numpy":
-        f = _numpy_rhs(S, mode, g, p, task, xs[0])
+        f = _numpy_rhs(S, mode, g, p, task, xs[0], settings)
         fun = lambda t, x: f(x)  # noqa: E731
         label = "scipy solve_ivp RK45 rtol 1e-8 atol 1e-10, per rollout, generated NumPy rhs"
     else:
@@ -197,12 +240,12 @@ def bench_scipy(system_name, mode, steps, n_rollouts=3, dt=1e-3, rhs="numpy"):
 
 
 def bench_numpy_rk4(system_name, mode, B, steps, repeats, dt=1e-3):
-    jax = _setup("float64")
+    jax, settings = _setup("float64")
     load0 = os.getloadavg()
-    sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
+    sim, g, p, task = _loop(system_name, mode, settings, dt=dt, steps=steps)
     S = sim.system
     x0 = _start_states(S, B, g, p, task, mode)
-    f = _numpy_rhs(S, mode, g, p, task, x0[0])
+    f = _numpy_rhs(S, mode, g, p, task, x0[0], settings)
 
     from jaxmm import rk4_step  # plain arithmetic on f's values: runs on NumPy arrays as they are
 
@@ -239,29 +282,27 @@ def _diffrax_rk4():
     return RK4()
 
 
-def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
-    jax = _setup("float64")
+def bench_diffrax(system_name, mode, B, steps, repeats, rhs="generated", dt=1e-3):
+    jax, settings = _setup("float64")
     import diffrax
-    from jaxmm.host_devices import batch_sharding
-    from jaxmm.systems.closed_form import closed_loop_rhs
+
+    from jaxmm import fields
+    from jaxmm.simulate import batch_sharding
 
     load0 = os.getloadavg()
-    sim, g, p, task = _loop(system_name, mode, dt=dt, steps=steps)
+    rhs = OLD_NAMES.get(rhs, rhs)
+    sim, g, p, task = _loop(system_name, mode, settings, dt=dt, steps=steps)
     S = sim.system
     x0 = _start_states(S, B, g, p, task, mode)
-    if rhs.startswith("fast"):
-        f = closed_loop_rhs(
-            S,
-            mode=mode,
-            coriolis="christoffel",
-            correction=True,
-            exact_model=True,
-            example=(x0[0], g, p, p, task),
-            backend="xla" if rhs == "fast-xla" else "auto",
-        ).rate
+    opts = dict(mode=mode, coriolis="christoffel", correction=True, exact_model=True)
+    if BASELINE_RHS[rhs] is not None:  # the generated field, built here (before jit); xdot alone
+        field = fields.generated_field(S, **opts, example=(x0[0], (g, p, p, task)), backend=BASELINE_RHS[rhs],
+                                       settings=settings)  # fmt: skip
+        f, rhs_kind = field.rate, field.kind
     else:
-        f = lambda x, g, p, n, t: S.rhs(x, g, p, n, t, mode=mode)[0]  # noqa: E731
-    term = diffrax.ODETerm(lambda t, y, args: f(y, g, p, p, task))
+        ref = fields.reference_field(S, **opts)
+        f, rhs_kind = (lambda x, args: ref(x, args)[0]), ref.kind
+    term = diffrax.ODETerm(lambda t, y, args: f(y, (g, p, p, task)))
     solver = diffrax.RK4() if hasattr(diffrax, "RK4") else _diffrax_rk4()
 
     def one(x):
@@ -286,6 +327,7 @@ def bench_diffrax(system_name, mode, B, steps, repeats, rhs="fast", dt=1e-3):
     med = statistics.median(times)
     us = med / (B * steps) * 1e6
     return dict(kind="baseline", baseline=f"diffrax-{rhs}", label=f"diffrax RK4 constant step, vmapped, {rhs} rhs",
+                rhs_kind=rhs_kind,
                 system=system_name, mode=mode, batch=B, steps=steps, times_s=times, compile_s=first - med,
                 us_per_rollout_step=us, rollout_steps_per_s=1e6 / us, sharded=sh is not None,
                 end_states=np.asarray(xe[:4]).tolist(), load_before=load0, load_after=os.getloadavg(),
@@ -345,14 +387,17 @@ def main():
     ap.add_argument("--systems", default="nhnh,nhh")
     ap.add_argument("--modes", default="dynamic,kinematic")
     ap.add_argument("--dtypes", default="float64,float32")
-    ap.add_argument("--impls", default="reference,fast")
-    ap.add_argument("--devices", default="1,2", help="host-device counts (JAXMM_HOST_DEVICES); batch 1 uses 1")
+    ap.add_argument("--impls", default="reference,generated",
+                    help=f"comma-separated: {', '.join(IMPLS)} (old names: {', '.join(OLD_NAMES)})")  # fmt: skip
+    ap.add_argument("--devices", default="1,2", help="host-device counts (each child's jaxmm.use_host_devices); "
+                    "batch 1 uses the first")  # fmt: skip
     ap.add_argument("--warm-cache", action="store_true")
     ap.add_argument("--baselines", action="store_true")
     ap.add_argument("--baseline-batches", default="256,4096")
     ap.add_argument("--baseline-modes", default=None, help="modes for the baselines (default: --modes)")
-    ap.add_argument("--baseline-rhs", default="fast,fast-xla,reference",
-                    help="right-hand sides for the diffrax baselines (fast = the C kernel's xdot)")  # fmt: skip
+    ap.add_argument("--baseline-rhs", default="generated,generated-xla,reference",
+                    help="right-hand sides for the diffrax baselines (generated = the default backend's xdot, "
+                    "the C kernel where it runs)")  # fmt: skip
     ap.add_argument("--scipy-rollouts", type=int, default=3)
     ap.add_argument("--no-jaxmm", action="store_true", help="baselines only")
     ap.add_argument("--child-timeout", type=float, default=300, help="seconds per subprocess")
@@ -362,7 +407,8 @@ def main():
     CHILD_TIMEOUT, RETRIES = a.child_timeout, a.retries
     _TMP = tempfile.mkdtemp(prefix="jaxmm_bench_")
     systems, modes, dtypes = a.systems.split(","), a.modes.split(","), a.dtypes.split(",")
-    impls, devices = a.impls.split(","), [int(d) for d in a.devices.split(",")]
+    impls, devices = _names(a.impls, IMPLS, "--impls"), [int(d) for d in a.devices.split(",")]
+    baseline_rhs = _names(a.baseline_rhs, BASELINE_RHS, "--baseline-rhs")
     all_batches = [int(b) for b in a.batches.split(",")]
     batches = all_batches if not a.no_jaxmm else []
     rows = []
@@ -403,7 +449,7 @@ def main():
                         env = dict(JAXMM_CACHE_DIR=os.path.join(d, "jaxmm"))
                         for which in ("cold", "warm"):
                             kw = dict(system_name=sysname, mode=mode, B=B, dtype=dtype, steps=a.steps, repeats=1,
-                                      impl="fast", save=os.path.join(d, f"{which}.npy"),
+                                      impl="generated", save=os.path.join(d, f"{which}.npy"),
                                       jax_cache=os.path.join(d, "xla"))  # fmt: skip
                             r = _run_child("jaxmm", devices=dev, env=env, **kw)
                             r["cache"] = which
@@ -426,11 +472,11 @@ def main():
             print(f"- float32 vs float64: {s} {m} batch {B} {impl} devices {dev}, {a.steps} steps: {d:.3g}")
             rows.append(dict(kind="diff", what="float32-float64", system=s, mode=m, batch=B, impl=impl, devices=dev,
                              max_abs=d, steps=a.steps))  # fmt: skip
-        if impl.startswith("fast") and (s, m, dt_, B, "reference", dev) in ends:
+        if impl.startswith("generated") and (s, m, dt_, B, "reference", dev) in ends:
             d = float(np.max(np.abs(e - ends[(s, m, dt_, B, "reference", dev)])))
-            print(f"- fast vs reference: {s} {m} batch {B} {dt_} devices {dev}: {d:.3g}")
-            rows.append(dict(kind="diff", what="fast-reference", system=s, mode=m, batch=B, dtype=dt_, devices=dev,
-                             max_abs=d, steps=a.steps))  # fmt: skip
+            print(f"- {impl} vs reference: {s} {m} batch {B} {dt_} devices {dev}: {d:.3g}")
+            rows.append(dict(kind="diff", what=f"{impl}-reference", system=s, mode=m, batch=B, dtype=dt_,
+                             devices=dev, max_abs=d, steps=a.steps))  # fmt: skip
         if dev != 1 and (s, m, dt_, B, impl, 1) in ends:
             d = float(np.max(np.abs(e - ends[(s, m, dt_, B, impl, 1)])))
             print(f"- {dev} vs 1 devices: {s} {m} batch {B} {dt_} {impl}: {d:.3g}")
@@ -443,13 +489,16 @@ def main():
         print("|---|---|---|---|---|---|---|---|---|---|")
         bmodes = (a.baseline_modes or a.modes).split(",")
         bb = [int(b) for b in a.baseline_batches.split(",")]
+        have_diffrax = importlib.util.find_spec("diffrax") is not None
+        if not have_diffrax:
+            print("<!-- diffrax is not installed: its baselines are skipped -->", flush=True)
         for sysname in systems:
             for mode in bmodes:
                 jobs = [("scipy", None, dict(rhs="numpy", n_rollouts=a.scipy_rollouts)),
                         ("scipy", None, dict(rhs="jax", n_rollouts=a.scipy_rollouts))]  # fmt: skip
                 jobs += [("numpy_rk4", None, dict(B=B, repeats=a.repeats)) for B in bb]
                 jobs += [("diffrax", dev, dict(B=B, repeats=a.repeats, rhs=rhs))
-                         for B in bb for rhs in a.baseline_rhs.split(",") for dev in devices]  # fmt: skip
+                         for B in bb for rhs in baseline_rhs for dev in devices if have_diffrax]  # fmt: skip
                 for kind, dev, kw in jobs:
                     r = _run_child(kind, devices=dev if dev is not None else 1, system_name=sysname, mode=mode,
                                    steps=a.steps, **kw)  # fmt: skip
