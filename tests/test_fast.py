@@ -359,3 +359,25 @@ def test_gradient_through_the_c_field_under_vmap_and_scan_equals_the_xla_form():
     c_val, c_grad = objective(_field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)), "c"))
     x_val, x_grad = objective(_field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)), "xla"))
     assert _rel(c_val, x_val) < 1e-13 and _rel(c_grad, x_grad) < 1e-12 and abs(float(c_grad)) > 1e-3
+
+
+@needs_c
+def test_lane_width_is_chosen_by_timing_where_the_cpu_offers_several(tmp_path, monkeypatch):
+    """With two candidate widths (as on AVX-512 or 128-bit SIMD), the kernel is timed at each once per CPU and
+    kernel, the choice remembered; kernels built at the chosen width give the same numbers."""
+    f = lambda x: (jnp.sin(x) * x + jnp.sqrt(x * x + 1.0),)  # noqa: E731
+    form = codegen.closed_form(f, jnp.zeros(3), name="lanes_probe")
+    monkeypatch.setattr(C, "lane_widths", lambda flags=None: (2, 4))
+    from jaxmm.fastpath.ffi import lanes_for
+
+    w = lanes_for(form, tmp_path)
+    assert w in (2, 4)
+    memo = __import__("json").loads((tmp_path / "lanes.json").read_text())
+    assert list(memo.values()) == [w]
+    monkeypatch.setattr(C, "build", lambda *a, **k: pytest.fail("timed again"))
+    assert lanes_for(form, tmp_path) == w  # remembered, not rebuilt
+    monkeypatch.undo()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 3)))
+    got = jax.vmap(build_kernels(form, tmp_path))(x)
+    np.testing.assert_allclose(got[0], f(x)[0], rtol=1e-14, atol=1e-15)
+    assert C.lane_widths("flags : fpu sse2 avx2") == (4,) and C.lane_widths("Features : neon") == (2, 4)

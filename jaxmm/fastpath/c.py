@@ -58,7 +58,7 @@ import sympy as sp
 from . import emit
 from . import symbolic as S
 
-BLK = 4  # rollouts per block: one AVX2 float64 vector (measured faster than 8 lanes of AVX-512 here)
+BLK = 4  # default rollouts per block (one AVX2 float64 vector); lane_widths() picks per CPU
 # Bump when kernel_source's output changes (the block functions and handlers are cached with the Python source).
 C_VERSION = 6  # (the prelude is not part of it: it is prepended at build time, keyed there)
 
@@ -74,6 +74,13 @@ def _kernel_file(name: str) -> str:
 # algorithms (same constants and steps; that module cites them).
 PRELUDE = _kernel_file("prelude.h")
 PRELUDE_HEADER = f"#define BLK {BLK}\n{PRELUDE}\n"
+
+
+def prelude_header(blk: int = BLK) -> str:
+    """The prelude for ``blk`` rollouts per vector."""
+    return f"#define BLK {int(blk)}\n{PRELUDE}\n"
+
+
 _HANDLER = string.Template(_kernel_file("handler.c.in"))
 _STEP = string.Template(_kernel_file("step.c.in"))
 _STEPS = string.Template(_kernel_file("steps.c.in"))
@@ -225,7 +232,13 @@ def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, u
 
 # --- building and loading ---------------------------------------------------------------------------------------
 
-_FLAGS = ("-O2", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=gnu11")
+# No -ffast-math: its -ffinite-math-only would let the compiler assume away the NaN and infinity the diagnostics
+# detect. Of its parts, reassociation (-fassociative-math, which needs -fno-signed-zeros and -fno-trapping-math) is
+# what makes long expression chains fast: measured 0.70 -> 0.54 us per (nh,nh) dynamic rollout-step on one core
+# (BENCHMARKS.md), results within rounding of the reference (tests/test_fast.py, 1e-12). Its one semantic change is
+# the sign of a zero result, which decides atan2 only on the exact negative real axis (y = +-0, x < 0).
+_FLAGS = ("-O2", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fassociative-math", "-fno-signed-zeros",
+          "-fPIC", "-shared", "-std=gnu11")  # fmt: skip
 _LOCK = threading.Lock()  # one build and one registration at a time (a sweep runs a thread per device)
 _REGISTERED: dict[str, tuple] = {}  # FFI target name -> (library path, the loaded ctypes.CDLL: kept loaded)
 
@@ -239,30 +252,46 @@ def compiler(cc: str | None = None) -> str | None:
     return None
 
 
-def _cpu_tag() -> str:
-    """What -march=native depends on: the machine and its CPU feature flags."""
-    flags = ""
+def cpu_flags() -> str:
+    """The CPU's feature flags as /proc/cpuinfo lists them (platform.processor() elsewhere)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith(("flags", "Features")):
-                flags = line
-                break
+                return line
     except OSError:
-        flags = platform.processor()
-    return hashlib.sha256(f"{platform.machine()}|{flags}".encode()).hexdigest()[:12]
+        pass
+    return platform.processor()
+
+
+def _cpu_tag() -> str:
+    """What -march=native depends on: the machine and its CPU feature flags."""
+    return hashlib.sha256(f"{platform.machine()}|{cpu_flags()}".encode()).hexdigest()[:12]
+
+
+def lane_widths(flags: str | None = None) -> tuple[int, ...]:
+    """The rollouts-per-vector (BLK) worth trying on this CPU, by its widest float64 SIMD registers: AVX-512 (8
+    lanes) tries 4 and 8 (a value in one zmm register, or in one ymm: 4 was faster on an AVX-512 Xeon, but that is
+    measured per kernel, see choose_lanes); AVX/AVX2 (4 lanes) uses 4 (8, two registers per value, measured 3x
+    slower: spills; 2 measured 1.8x slower); 128-bit SIMD (SSE2, NEON) tries 2 and 4."""
+    words = set((flags if flags is not None else cpu_flags()).replace(":", " ").split())
+    if "avx512f" in words:
+        return (4, 8)
+    if "avx" in words or "avx2" in words:
+        return (4,)
+    return (2, 4)
 
 
 class BuildError(RuntimeError):
     """No C compiler, or it failed (the message carries its output)."""
 
 
-def build(kernels: str, name: str, directory: Path, cc: str | None = None) -> Path:
-    """Compile :data:`PRELUDE_HEADER` + ``kernels`` (of :func:`kernel_source`) into a shared library in
+def build(kernels: str, name: str, directory: Path, cc: str | None = None, blk: int = BLK) -> Path:
+    """Compile the prelude for ``blk`` lanes + ``kernels`` (of :func:`kernel_source`) into a shared library in
     ``directory`` with the compiler :func:`compiler` finds for ``cc``, cached by the source, the compiler
     command and the CPU."""
     import jax.ffi
 
-    source = PRELUDE_HEADER + kernels
+    source = prelude_header(blk) + kernels
     cc = compiler(cc)
     if cc is None:
         raise BuildError("no C compiler found (set JAXMM_CC or CC)")
@@ -285,6 +314,57 @@ def _compile(cmd, source, name, directory: Path, out: Path):
         if proc.returncode != 0:
             raise BuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
         os.replace(lib, out)  # atomic: a concurrent process sees the whole library or none
+
+
+_BENCH = r"""
+double jm_bench_lanes(int64_t iters) {
+  vd in[${n_in}], out[${n_out}];
+  for (int i = 0; i < ${n_in}; i++) in[i] = VD(0.3 + 0.01 * i);
+  for (int64_t it = 0; it < iters; it++) { ${block}(in, out); in[0] = in[0] + 1e-300 * out[0]; }
+  return out[0][0];
+}
+"""
+
+
+def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Path, cc: str | None = None) -> int:
+    """The rollouts per vector (BLK) for ``kernels`` on this CPU: the only candidate of :func:`lane_widths`, or
+    the fastest of them on ``block`` (a block function of ``kernels`` with ``n_in`` inputs and ``n_out`` outputs),
+    timed once per CPU and kernel and remembered in ``directory/lanes.json``."""
+    import ctypes as ct
+    import json
+    import time
+
+    widths = lane_widths()
+    if len(widths) == 1:
+        return widths[0]
+    key = f"{_cpu_tag()}:{block}:{hashlib.sha256(kernels.encode()).hexdigest()[:12]}"
+    memo = directory / "lanes.json"
+    try:
+        known = json.loads(memo.read_text())
+    except (OSError, ValueError):
+        known = {}
+    if key in known:
+        return int(known[key])
+    bench = string.Template(_BENCH).substitute(n_in=n_in, n_out=n_out, block=block)
+    cost = {}
+    for w in widths:
+        lib = ct.CDLL(str(build(kernels + bench, f"lanes_{block}", directory, cc, w)))
+        fn = lib.jm_bench_lanes
+        fn.argtypes, fn.restype = [ct.c_int64], ct.c_double
+        fn(50)
+        t0 = time.perf_counter()
+        fn(2000)
+        cost[w] = (time.perf_counter() - t0) / w  # per rollout
+    best = min(cost, key=cost.get)
+    known[key] = best
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tmp = memo.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(known, indent=1))
+        os.replace(tmp, memo)
+    except OSError:
+        pass
+    return best
 
 
 _PROBE: dict = {}

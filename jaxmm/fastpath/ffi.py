@@ -90,6 +90,12 @@ class Kernels:
         return f(*[jnp.asarray(leaf, jnp.float64) for leaf in leaves], *extra)
 
 
+def lanes_for(form: ClosedForm, directory: Path, cc: str | None = None) -> int:
+    """The rollouts per vector for ``form``'s kernels on this CPU (:func:`jaxmm.fastpath.c.choose_lanes`)."""
+    n_in, n_out = sum(map(c._size, form.in_shapes)), sum(map(c._size, form.out_shapes))
+    return c.choose_lanes(form.c_source, f"{form.name}_all_block", n_in, n_out, directory, cc)
+
+
 def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> Kernels:
     """Build (or load) ``form``'s kernel library in ``directory`` and register its FFI targets.
 
@@ -98,7 +104,7 @@ def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> K
     """
     if not form.has_c:
         raise c.BuildError(f"{form.name}: no C kernel (an input or output is not float64)")
-    lib = c.build(form.c_source, form.name, directory, cc)
+    lib = c.build(form.c_source, form.name, directory, cc, lanes_for(form, directory, cc))
     kinds = ("all", "first", "step") if form.has_step else ("all", "first")
     return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds})
 
@@ -169,5 +175,5 @@ def build_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | Non
         + upd.c_source
         + c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes, upd.out_shapes, m_rows)
     )
-    lib = c.build(source, name, directory, cc)
+    lib = c.build(source, name, directory, cc, lanes_for(rhs, directory, cc))
     return StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m_rows)
