@@ -192,3 +192,64 @@ def set_gains(gains, keys, values):
         else:
             changes[k.name] = v
     return dataclasses.replace(gains, **changes)
+
+
+def batch_overrides(sc: Scenario, system: str | System, columns: dict) -> dict:
+    """Batched Simulator.run arguments: ``sc`` with ``columns`` = {key: (B,) values} applied run by run.
+
+    The same values :func:`apply_overrides` gives each run (scalar keys only: ``gains.Lambda`` takes one number
+    per run, times I), built as arrays at once: a sweep's chunk of a few hundred runs costs milliseconds, not
+    the seconds of one scenario per run. Returns dict(x0 (B, n_x), gains, plant, nominal (leaves (B, ...)),
+    task (shared)).
+    """
+    system = get_system(system)
+    cols = {parse_key(k): np.asarray(v, dtype=float).reshape(-1) for k, v in columns.items()}
+    sizes = {v.shape[0] for v in cols.values()}
+    if len(sizes) > 1:
+        raise InputError(f"batch_overrides: columns of different lengths {sorted(sizes)}")
+    B = sizes.pop() if sizes else 1
+    for k in cols:
+        _check_name(k, system, sc)
+
+    def tile(obj):
+        return {f: np.broadcast_to(np.asarray(getattr(obj, f), dtype=float), (B, *np.shape(getattr(obj, f)))).copy()
+                for f in leaf_names(obj)}  # fmt: skip
+
+    x0 = np.broadcast_to(np.asarray(sc.x0, dtype=float), (B, system.n_x)).copy()
+    parts = {"gains": tile(sc.gains), "plant": tile(sc.plant), "nominal": tile(sc.nominal)}
+    init = {}
+    for k, v in cols.items():
+        if k.group == "init":
+            init[k.name] = v
+        elif k.group == "x0":
+            x0[:, system.state_names.index(k.name)] = v
+        elif k.group == "gains" and k.name == "Lambda" and k.entry is None:
+            parts["gains"]["Lambda"] = v[:, None, None] * np.eye(2)
+    for k, v in cols.items():  # diagonal entries after whole matrices, as apply_overrides
+        if k.group == "gains" and k.entry is not None:
+            parts["gains"][k.name][:, k.entry, k.entry] = v
+        elif k.group in ("gains", "plant", "nominal") and not (k.group == "gains" and k.name == "Lambda"):
+            parts[k.group][k.name] = v
+        elif k.group == "params":
+            parts["plant"][k.name] = v.copy()
+            parts["nominal"][k.name] = v.copy()
+    if init:
+        x0 = _platform_from_frenet_batch(x0, sc.task.platform_path, init)
+    out = {g: dataclasses.replace(getattr(sc, g), **parts[g]) for g in parts}
+    return dict(x0=x0, **out, task=sc.task)
+
+
+def _platform_from_frenet_batch(x0, path, init: dict):
+    """:func:`_platform_from_frenet` for every row of ``x0`` (B, n_x), ``init`` = {name: (B,) values}."""
+    import jax
+
+    fr = jax.vmap(lambda p, th: frenet(path, p, th))(jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2]))
+    s = init.get("s", np.asarray(fr.s, dtype=float))
+    l = init.get("l", np.asarray(fr.l, dtype=float))
+    th = init.get("theta_err", np.asarray(fr.theta, dtype=float))
+    th_r = np.asarray(jax.vmap(path.tangent_angle)(jnp.asarray(s)), dtype=float)
+    p = np.asarray(jax.vmap(path.position)(jnp.asarray(s)), dtype=float)
+    p = p + l[:, None] * np.stack([-np.sin(th_r), np.cos(th_r)], axis=1)
+    out = np.array(x0, dtype=float)
+    out[:, 0], out[:, 1], out[:, 2] = p[:, 0], p[:, 1], th_r + th
+    return out

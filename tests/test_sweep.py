@@ -1007,3 +1007,27 @@ def test_quickstart_end_to_end(tmp_path):
     assert words <= {"converged", "not converged in time"}, words
     assert np.all(ds["max_lam_dt"].values < RK4_STABILITY_BOUND)
     assert seconds < 60, f"quickstart took {seconds:.0f} s (compile included); it must stay under a minute"
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        _axis("init.l", "lin = [-1.0, 1.0, 3]") + _axis("init.theta_err", "values = [0.5, -2.0]"),
+        _axis("gains.Lambda_2", "values = [1.5, 3.0]", "relative = true") + _axis("params.m1", "values = [0.5, 2.0]"),
+        _axis("gains.Lambda", "values = [1.0, 4.0]")
+        + _axis("x0.th1", "values = [0.1, 0.2]")
+        + _mc('"init.s" = [-1.0, 1.0]\n"plant.m_p" = [8.0, 12.0]', "samples = 3"),
+    ],
+)
+def test_batch_equals_one_scenario_per_run(extra):
+    """spec.batch (all runs' arrays at once) gives each run exactly what apply_overrides gives it alone."""
+    spec = parse_spec(SWEEP + extra, "x.toml")
+    idx = np.arange(spec.n_runs)[::-1]  # any order
+    got = spec.batch(idx)
+    base = spec.baseline()
+    want = [apply_overrides(base, spec.system, spec.overrides(int(i))) for i in idx]
+    np.testing.assert_array_equal(got["x0"], np.stack([np.asarray(w.x0) for w in want]))
+    for group in ("gains", "plant", "nominal"):
+        for a, b in zip(jax.tree_util.tree_leaves(got[group]), jax.tree_util.tree_leaves(stack([getattr(w, group)
+                        for w in want])), strict=True):  # fmt: skip
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=group)

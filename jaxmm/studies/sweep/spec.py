@@ -51,14 +51,12 @@ import math
 import tomllib
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from ...errors import InputError
 from ...fields import RHS_CHOICES
 from ...models.lagrange import CORIOLIS_FACTORIZATIONS
-from ...scenarios import SCENARIOS, Scenario, apply_overrides, get_value, scenario
-from ...simulate import stack
+from ...scenarios import SCENARIOS, Scenario, apply_overrides, batch_overrides, get_value, scenario
 from ...summaries import SummaryConfig
 from ...systems import MODES, SYSTEMS, get_system
 
@@ -178,14 +176,24 @@ class SweepSpec:
                 out[k] = float(vals[pos[-1]])
         return out
 
+    def columns(self, indices, _cache=None) -> dict[str, np.ndarray]:
+        """{key: (len(indices),) absolute values} of the runs ``indices``: :meth:`overrides`, run by run, as arrays."""
+        base, samples = _cache if _cache else (self.baseline(), self.samples())
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        pos = np.unravel_index(idx, self.shape)
+        out = {}
+        for a, p in zip(self.axes, pos, strict=False):
+            v = np.asarray(a.values, dtype=float)[p]
+            out[a.key] = v * self._baseline_value(base, a.key) if a.relative else v
+        if self.montecarlo:
+            for k, vals in samples.items():
+                out[k] = np.asarray(vals, dtype=float)[pos[-1]]
+        return out
+
     def batch(self, indices) -> dict:
-        """Batched (stacked) Simulator.run arguments for the runs ``indices``."""
-        base, samples = self.baseline(), self.samples()
-        scs = [apply_overrides(base, self.system, self.overrides(int(i), (base, samples))) for i in indices]
-        return dict(
-            x0=jnp.stack([s.x0 for s in scs]), gains=stack([s.gains for s in scs]),
-            plant=stack([s.plant for s in scs]), nominal=stack([s.nominal for s in scs]), task=base.task,
-        )  # fmt: skip
+        """Batched Simulator.run arguments for the runs ``indices`` (the baseline with each run's overrides)."""
+        base = self.baseline()
+        return batch_overrides(base, self.system, self.columns(indices, (base, self.samples())))
 
     def _where(self) -> str:
         return f"{self.path}: " if self.path else ""
