@@ -75,7 +75,7 @@ def closed_form_of(system, *, mode, coriolis, correction, exact_model, example, 
     def on_derive(name):
         if log is not None:
             log(f"deriving the closed form of the {system.name} {mode} loop ({name}), once per configuration "
-                f"and machine: about 10 s, cached in {settings.closed_form_dir}")  # fmt: skip
+                f"and machine (seconds), cached in {settings.closed_form_dir}")  # fmt: skip
 
     with _LOCK:
         if key not in _FORMS:
