@@ -149,15 +149,13 @@ def summary_update_form(n_x: int, info_struct, summary: tuple, settings: Setting
 STEPS_ROWS = 64  # save intervals per multi-step kernel call when a trajectory is saved (one kernel variant)
 
 
-def _steps_kernel(cf, settings, n_x, info_struct, summary, exact_model):
-    """The multi-step field method (``VectorField.steps``) of the C closed form ``cf``, for ``summary``: one kernel
-    for one save interval per call (sweeps save only the end state) and one for up to STEPS_ROWS intervals
-    (trajectories: XLA's per-call cost, about 15 us, is then paid once per STEPS_ROWS save points)."""
+def _steps_method(cf, kernels, summary, exact_model):
+    """The multi-step field method (``VectorField.steps``) of the C closed form ``cf`` on ``kernels`` ({rows:
+    StepsKernel}), for ``summary``: one kernel for one save interval per call (sweeps save only the end state)
+    and one for up to STEPS_ROWS intervals (trajectories: XLA's per-call cost, about 15 us, is then paid once
+    per STEPS_ROWS save points)."""
     from .fastpath import namespaces
-    from .fastpath.ffi import build_steps
 
-    upd_form = summary_update_form(n_x, info_struct, summary, settings)
-    kernels = {m: build_steps(cf, upd_form, settings.closed_form_dir, settings.cc, m) for m in (1, STEPS_ROWS)}
     cfg, singular_tol, frenet_tol = summary
 
     def reference(x, acc, step, form_args, dt, t_tail, n_int, n, m):
@@ -186,7 +184,7 @@ def _steps_kernel(cf, settings, n_x, info_struct, summary, exact_model):
         ref = lambda *a: reference(*a, n, m)  # noqa: E731
         return kernels[m](x, acc, step, form_args, dt, t_tail, n, n_intervals, reference=ref)
 
-    steps.rows = (1, STEPS_ROWS)
+    steps.rows = tuple(kernels)
     return steps
 
 
@@ -201,7 +199,7 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
     Where the loop has no closed form, warns and returns the reference field.
     """
     from .fastpath import Unsupported, c, namespaces
-    from .fastpath.ffi import build_kernels
+    from .fastpath.ffi import build_kernels, build_with_steps
 
     settings = settings or Settings()
     try:
@@ -220,8 +218,15 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
 
     dtype = jnp.result_type(example[0])
     if ops is None and resolve_backend(backend, dtype, settings) == "c":
+        steps = None
         try:
-            kern = build_kernels(cf, settings.closed_form_dir, settings.cc)
+            if summary is not None and cf.has_step:  # one library: the field's kernels and the multi-step ones
+                info_struct = jax.eval_shape(lambda *a: cf(*a), *_struct(unpack(*example)))[1]
+                upd = summary_update_form(int(jnp.size(example[0])), info_struct, summary, settings)
+                kern, multi = build_with_steps(cf, upd, settings.closed_form_dir, settings.cc, (1, STEPS_ROWS))
+                steps = _steps_method(cf, multi, summary, exact_model)
+            else:
+                kern = build_kernels(cf, settings.closed_form_dir, settings.cc)
         except c.BuildError as e:
             raise RuntimeError(f"jaxmm: the C kernel of the {system.name} {mode} loop failed to build (use "
                                f"backend 'xla', or $JAXMM_FAST_BACKEND=xla on the CLI): {e}") from None  # fmt: skip
@@ -231,10 +236,6 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
             ref = lambda dt_, x_, *rest: rk4_step(lambda y: cf(y, *rest, ops=namespaces.FAST_JAX), x_, dt_)  # noqa: E731
             return kern.step(dt, *unpack(x, args), reference=ref)
 
-        steps = None
-        if summary is not None and cf.has_step:
-            info_struct = jax.eval_shape(lambda *a: cf(*a), *_struct(unpack(*example)))[1]
-            steps = _steps_kernel(cf, settings, int(jnp.size(example[0])), info_struct, summary, exact_model)
         return VectorField(fn=lambda x, args: kern(*unpack(x, args)), rate=lambda x, args: kern.first(*unpack(x, args)),
                            step=step if cf.has_step else None, kind="generated (c)", steps=steps,
                            steps_config=summary if steps is not None else None)  # fmt: skip

@@ -25,13 +25,22 @@ What is emitted, from the same SymPy expressions as the Python closed form
   argument), a fused classical RK4 step (:func:`step_source`): the
   all-outputs block at the step's start and the first-output block for
   stages 2-4, with the stage updates in C. One call per step instead of
-  four: measured 0.39 -> 0.34 us per (nh,h) rollout-step on one core.
+  four: measured 0.39 -> 0.34 us per (nh,h) rollout-step on one core;
+- the multi-step kernel (:func:`steps_source`, ``kernels/steps.c.in``): many
+  such steps per call with the summaries' update folded in after each step's
+  first stage, itself generated from :func:`jaxmm.summaries.update` (integer
+  flags and step indices held exactly as doubles, bit operations on them), the
+  state and accumulators kept in locals for the whole call, the decimated
+  trajectory written once per save point. XLA's per-step loops (the summaries
+  were about 24 small elementwise loops per step) and per-call costs vanish.
 
-sin, cos and atan2 are ports of :mod:`jaxmm.fastmath` (same coefficients,
+sin, cos and atan2 are ports of :mod:`jaxmm.fastpath.fastmath` (same coefficients,
 same reduction; within a few ulp of libm), so they vectorise too. Compiled
-with ``-O2 -march=native -fno-math-errno -fno-trapping-math`` and no
-``-ffast-math``: NaN and infinity keep their IEEE meaning (the diagnostics
-rely on them), only FMA contraction may change the last bits. Shared
+with ``-O2 -march=native -fno-math-errno -fno-trapping-math
+-fassociative-math -fno-signed-zeros`` (see ``_FLAGS``: reassociation is
+measured and harmless) and no ``-ffinite-math-only``: NaN and infinity keep
+their IEEE meaning (the diagnostics rely on them). The vector width (BLK) is
+chosen for the CPU at run time (:func:`lane_widths`, :func:`choose_lanes`). Shared
 libraries are cached next to the generated Python
 (``Settings.closed_form_dir``), keyed by the source, the compiler command
 and the CPU, so a different machine never loads a library built for another

@@ -163,17 +163,21 @@ class StepsKernel:
         return outs[0], jax.tree_util.tree_unflatten(acc_tree, acc_out), outs[-2], outs[-1]
 
 
-def build_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, m_rows: int = 1):
-    """Build (or load) the multi-step kernel of ``rhs`` (a closed loop's closed form) and ``upd`` (its summaries'
-    update) for up to ``m_rows`` save intervals per call, in ``directory``, and register it (a StepsKernel).
-    Raises :class:`jaxmm.fastpath.c.BuildError` as build_kernels."""
+def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, rows=(1,)):
+    """``rhs``'s Kernels and its multi-step kernels with ``upd`` (its summaries' update) for each number of save
+    intervals per call in ``rows``: one library, so the closed loop's block functions are compiled once (a
+    compile of the (nh,nh) dynamic loop takes seconds). Returns (Kernels, {rows: StepsKernel}); raises
+    :class:`jaxmm.fastpath.c.BuildError` as build_kernels."""
     if not (rhs.has_c and upd.has_c):
         raise c.BuildError(f"{rhs.name}/{upd.name}: no C kernel (an input or output is not float64 or int32)")
-    name = f"{rhs.name}__{upd.name}_steps{m_rows}"
-    source = (
-        rhs.c_source
-        + upd.c_source
-        + c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes, upd.out_shapes, m_rows)
-    )
-    lib = c.build(source, name, directory, cc, lanes_for(rhs, directory, cc))
-    return StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m_rows)
+    names = {m: f"{rhs.name}__{upd.name}_steps{m}" for m in rows}
+    source = rhs.c_source + upd.c_source
+    for m, name in names.items():
+        source += c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes,
+                                 upd.out_shapes, m)  # fmt: skip
+    lib = c.build(source, f"{rhs.name}__{upd.name}", directory, cc, lanes_for(rhs, directory, cc))
+    kinds = ("all", "first", "step") if rhs.has_step else ("all", "first")
+    kern = Kernels(form=rhs, targets={v: c.register(lib, f"{rhs.name}_{v}_ffi") for v in kinds})
+    steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m)
+             for m, name in names.items()}  # fmt: skip
+    return kern, steps
