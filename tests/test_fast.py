@@ -15,6 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TOL
+from helpers import random_states as _random_inputs
+from helpers import rel as _rel
 
 import jaxmm
 from jaxmm import fastpath as codegen
@@ -30,7 +33,6 @@ SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_fast_")))
 HAVE_C = C.probe(SETTINGS.closed_form_dir) is None
 needs_c = pytest.mark.skipif(not HAVE_C, reason=f"no working C compiler: {C.probe(SETTINGS.closed_form_dir)}")
 BACKENDS = ["xla", pytest.param("c", marks=needs_c)]
-TOL = 1e-12  # the generated form against the reference (relative, with an absolute floor of 1)
 
 
 def _field(S_, mode, example, backend="auto", exact=True, coriolis="christoffel"):
@@ -42,22 +44,6 @@ def _field(S_, mode, example, backend="auto", exact=True, coriolis="christoffel"
 def _form(S_, mode, example, exact=True):
     return fields.closed_form_of(S_, mode=mode, coriolis="christoffel", correction=True, exact_model=exact,
                                  example=example, settings=SETTINGS)  # fmt: skip
-
-
-def _rel(a, b):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    both_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
-    with np.errstate(invalid="ignore"):  # inf - inf where both are +inf (no arm Frenet frame): masked
-        err = np.where(both_inf, 0.0, np.abs(a - b) / (1.0 + np.abs(a)))
-    return float(np.max(err)) if err.size else 0.0
-
-
-def _random_inputs(system, n, seed):
-    rng = np.random.default_rng(seed)
-    x0 = np.asarray(system.paper_state())
-    xs = x0 + rng.normal(0.0, 0.3, (n, x0.size))
-    xs[:, len(system.q_names) :] = rng.normal(0.0, 0.5, (n, x0.size - len(system.q_names)))
-    return jnp.asarray(xs)
 
 
 CONFIGS = [("nhnh", "dynamic"), ("nhnh", "kinematic"), ("nhh", "dynamic"), ("nhh", "kinematic")]

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import per_step as _per_step
+from helpers import rel as _rel
 
 import jaxmm
 from jaxmm.fastpath import c as C
@@ -22,19 +24,6 @@ from jaxmm.summaries import SummaryConfig
 
 SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_steps_")))
 pytestmark = pytest.mark.skipif(C.probe(SETTINGS.closed_form_dir) is not None, reason="no working C compiler")
-
-
-def _per_step(sim):
-    """``sim`` with its fields stripped of the multi-step kernel: the per-step path."""
-    sim._fields = {k: VectorField(fn=f.fn, rate=f.rate, step=f.step, kind=f.kind) for k, f in sim._fields.items()}
-    return sim
-
-
-def _rel(a, b):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    same = (np.isnan(a) & np.isnan(b)) | (np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b)))
-    with np.errstate(invalid="ignore"):
-        return float(np.max(np.where(same, 0.0, np.abs(a - b) / (1.0 + np.abs(a)))))
 
 
 def _compare(sim_kw, run_kw, name):
