@@ -13,3 +13,4 @@ MODES = ("dynamic", "kinematic")  # jaxmm.systems.base.System.rhs
 CORIOLIS_FACTORIZATIONS = ("christoffel", "alternative")  # jaxmm.models.lagrange
 SCENARIOS = ("paper",)  # jaxmm.scenarios.scenario
 RHS = ("generated", "reference")  # jaxmm.fields.build_field
+CONDITION_CRITERIA = ("decay", "strict")  # jaxmm.studies.conditions.CRITERIA

@@ -55,3 +55,39 @@ def parse_key(text: str) -> Key:
         matrix, i = MATRIX_ENTRIES[name]
         return Key(text=text.strip(), group=group, name=matrix, entry=i)
     return Key(text=text.strip(), group=group, name=name)
+
+
+def key_units(key: str, system: str = "") -> str:
+    """Unit of an override key's value ("" for gains, whose units vary, and for unknown keys).
+
+    ``system`` matters for ``x0.th2``: the (nh,h) RTR arm's second joint is prismatic (m), the (nh,nh)
+    pendulum's revolute (rad)."""
+    try:
+        k = parse_key(key)
+    except InputError:
+        return ""
+    group, name = k.group, k.name
+    if group == "init":
+        return {"l": "m", "s": "m", "theta_err": "rad"}.get(name, "")
+    if group == "x0":
+        if name in ("x", "y", "s"):
+            return "m"
+        if name == "th2":
+            return "m" if system == "nhh" else "rad"
+        if name in ("theta", "th1", "th3", "psi"):
+            return "rad"
+        if name in ("v", "sdot"):
+            return "m/s"
+        if name == "th2dot":
+            return "m/s" if system == "nhh" else "rad/s"
+        if name.endswith("dot") or name in ("omega", "u1", "u2"):
+            return "rad/s"
+        return ""
+    if group in ("plant", "nominal", "params"):
+        if name.startswith("m"):
+            return "kg"
+        if name.startswith("I"):
+            return "kg m^2"
+        if name.startswith(("l", "r", "b", "d")):
+            return "m"
+    return ""

@@ -50,11 +50,11 @@ def fixed_and_auto(tmp_path_factory):
 def test_stiff_gain_is_unresolved_at_fixed_dt_and_resolved_with_auto(fixed_and_auto):
     fixed, auto = fixed_and_auto["fixed"], fixed_and_auto["auto"]
     # K2 = 2000 needs |lambda| ~ 2000/100 * 1975 ~ 4e4 1/s: dt = 1e-3 gives |lambda dt| ~ 40 >> 2.78.
-    o_fixed = fixed.outcome.sel({"gains.K2": 2000.0}).item()
+    o_fixed = fixed.outcome.sel(gains_K2=2000.0).item()
     assert OUTCOMES[o_fixed] == "numerically unresolved", OUTCOMES[o_fixed]
-    assert fixed.max_lam_dt.sel({"gains.K2": 2000.0}).item() > RK4_STABILITY_BOUND
+    assert fixed.max_lam_dt.sel(gains_K2=2000.0).item() > RK4_STABILITY_BOUND
     # With auto the same closed loop is resolved and the arm error decays (it is closed-loop stable).
-    stiff = auto.sel({"gains.K2": 2000.0})
+    stiff = auto.sel(gains_K2=2000.0)
     assert stiff.outcome.item() != UNRESOLVED
     assert stiff.max_lam_dt.item() <= RK4_STABILITY_BOUND
     assert stiff.dt.item() < 1e-4
@@ -64,12 +64,12 @@ def test_stiff_gain_is_unresolved_at_fixed_dt_and_resolved_with_auto(fixed_and_a
     assert np.isfinite(arm1)
     assert arm1 / arm0 == pytest.approx(np.exp(-0.6), abs=0.05)
     # The mild gain keeps a large step (grouping: not everything at the smallest dt).
-    assert auto.dt.sel({"gains.K2": 100.0}).item() >= 4 * stiff.dt.item()
+    assert auto.dt.sel(gains_K2=100.0).item() >= 4 * stiff.dt.item()
 
 
 def test_auto_agrees_with_a_fixed_small_step(fixed_and_auto):
     """The auto run of K2 = 100 (dt = 5e-4) matches a direct rollout at that step."""
-    auto = fixed_and_auto["auto"].sel({"gains.K2": 100.0})
+    auto = fixed_and_auto["auto"].sel(gains_K2=100.0)
     sc = jaxmm.apply_overrides(jaxmm.scenario("nhnh"), "nhnh", {"gains.K2": 100.0})
     res = jaxmm.Simulator("nhnh", t_final=0.3, dt=auto.dt.item()).run(x0=sc.x0, gains=sc.gains)
     np.testing.assert_allclose(auto.final_error.values, res.summary["final_error"], rtol=1e-12, atol=1e-15)

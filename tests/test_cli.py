@@ -29,8 +29,8 @@ from jaxmm.outcomes import OUTCOMES
 T_FINAL = 0.2
 PLATFORM_FIGS = ["platform_xy.png", "platform_l.png", "platform_theta.png", "torques.png"]
 FIGS = {
-    "nhh": ["ee_errors.png", *PLATFORM_FIGS],
-    "nhnh": ["tip_errors.png", "arm_frenet_errors.png", *PLATFORM_FIGS],
+    "nhh": ["errors.png", "ee_errors.png", *PLATFORM_FIGS],
+    "nhnh": ["errors.png", "tip_errors.png", "arm_frenet_errors.png", *PLATFORM_FIGS],
 }
 SIGNALS = {
     "nhh": ["l", "theta_err", "s_platform", "margin_platform", "e_x", "e_y", "e_z", "e_s", "E", "V1", "V_E",
@@ -220,8 +220,9 @@ def test_kinematic_mode_and_step_plan(tmp_path):
     x0 = expected_x0("nhh")
     np.testing.assert_array_equal(d["state"][0, :nq], x0[:nq])
     assert np.any(d["state"][0, nq : nq + len(system.zeta_names)] != 0.0)  # velocities start at zeta_r
-    for name in FIGS["nhh"]:
-        assert (out / name).is_file()
+    for name in FIGS["nhh"]:  # every figure but the torques: kinematic mode has none to draw
+        assert (out / name).is_file() == (name != "torques.png")
+    assert "torques.png" not in info["files"]["figures"]
 
 
 # --- rejected input ---------------------------------------------------------------------------
@@ -421,7 +422,7 @@ def test_help_imports_no_jax():
     """``jaxmm --help`` (and each command's) answers without importing JAX, SymPy or matplotlib: it stays fast."""
     code = ("import sys\nfrom jaxmm.cli import main\n"
             "for argv in (['--help'], ['simulate', '--help'], ['sweep', '--help'], ['tune', '--help'],\n"
-            "             ['conditions', '--help'], ['report', '--help']):\n"
+            "             ['conditions', '--help'], ['report', '--help'], ['inspect', '--help']):\n"
             "    assert main(argv) == 0\n"
             "heavy = [m for m in ('jax', 'sympy', 'matplotlib', 'numpy') if m in sys.modules]\n"
             "sys.exit(f'imported {heavy}' if heavy else 0)\n")  # fmt: skip

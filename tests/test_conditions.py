@@ -173,9 +173,13 @@ def test_bad_input_out_is_file_and_unknown_system(tmp_path):
 
 
 def test_tiny_study_end_to_end_through_cli(tmp_path, capsys):
+    """Two rounds of a K2 study (3 gains x 2 starts, 0.05 s): the files, the rounds' sweeps with the same
+    starts, a bracket that follows from the evaluations, counts instead of a bare yes/no."""
+    from jaxmm.studies.sweep.store import open_results
+
     out = tmp_path / "cond"
     argv = ["conditions", "--system", "nhnh", "--conditions", "K2", "--samples", "2", "--points", "3",
-            "--t-final", "0.05", "--out", str(out), "-q"]  # fmt: skip
+            "--max-rounds", "2", "--t-final", "0.05", "--out", str(out), "-q"]  # fmt: skip
     args = _parser().parse_args(argv)
     assert args.func(args, _ctx(argv)) == 0
     printed = capsys.readouterr().out
@@ -184,14 +188,32 @@ def test_tiny_study_end_to_end_through_cli(tmp_path, capsys):
         assert p.is_file() and p.stat().st_size > 0 and str(p) in printed
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     (row,) = json.loads(js.read_text())
-    assert row["gain"] == "K2" and len(row["gains"]) == 3 and len(row["fraction_converged"]) == 3
+    assert row["gain"] == "K2" and row["rounds"] == 2 and len(row["evaluations"]) == 6
+    rounds = [open_results(d) for d in row["round_dirs"]]
+    assert [len(r["gains_K2"]) for r in rounds] == [3, 3]
+    for key in ("init_l", "init_theta_err", "x0_th1", "x0_th3"):  # the Monte-Carlo starts held fixed
+        np.testing.assert_array_equal(rounds[0][key].values, rounds[1][key].values)
+    ev = row["evaluations"]
+    b = C.empirical_boundary([e["gain"] for e in ev], [e["passed"] for e in ev])
+    if row["status"] == C.NO_FAILURE:
+        assert row["failing"] is None and row["passing"] == min(e["gain"] for e in ev)
+    elif b.found:
+        assert (row["failing"], row["passing"]) == (b.lower, b.value)
     assert row["kmax_along"] > 0 and row["kmax_region"] >= row["kmax_along"] * 0.5
     assert row["theoretical_bound"] == pytest.approx(0.5 * row["kmax_along"] ** 2)
+    assert row["theoretical_bound_paper_start"] == pytest.approx(0.5 * 3.2649191**2, rel=1e-6)
     assert "gains.K2" in row["kmax_along_at"] and len(row["kmax_region_at"]) == 3
-    assert all(0.0 <= f <= 1.0 for f in row["lyapunov_increase_fraction"])
-    assert isinstance(row["increases_only_where_violated"], bool)
-    assert math.isfinite(row["dt"]) and row["dt"] * max(row["gains"]) * C.STIFFNESS_PER_GAIN < 2.0
-    assert "K2 > Kmax^2/2" in md.read_text()
+    ly = row["lyapunov"]
+    assert ly["runs"] == 12 and isinstance(ly["statement"], str) and "True" not in ly["statement"]
+    assert ly["with_increase"] == sum(e["lyapunov_increases"] for e in ev)
+    assert "increases_only_where_violated" not in row
+    assert "converge within t = 0.05 s" in row["criterion_text"] and "arm error" in row["criterion_text"]
+    assert row["horizon"]["t_final"] == 0.05 and not row["horizon"]["auto"]
+    assert any("shorter than 3 time constants" in w and "2 1/s" in w for w in row["warnings"])
+    assert all(e["dt"] * e["gain"] * C.STIFFNESS_PER_GAIN < 2.0 for e in ev)
+    text = md.read_text()
+    assert "K2 > Kmax^2/2" in text and "Convergence criterion:" in text and row["headline"] in text
+    assert row["headline"] in printed and ly["statement"] in printed
     # a second run into the same directory is refused, naming --out
     with pytest.raises(InputError, match="--out"):
         args.func(args, _ctx(argv))
@@ -221,3 +243,139 @@ def test_json_row_cleaning():
 
     row = json_safe(dict(a=math.nan, b=[1.0, math.inf, np.float64(2.0)], c={"d": np.int64(3)}, e=np.bool_(True)))
     assert json.loads(json.dumps(row, allow_nan=False)) == dict(a=None, b=[1.0, None, 2.0], c={"d": 3}, e=True)
+
+
+# --- the bracketing search on synthetic outcomes -------------------------------------------------------
+
+
+def _counting(fn):
+    calls = []
+
+    def evaluate(g, k):
+        calls.append((k, np.array(g)))
+        return fn(np.asarray(g))
+
+    return evaluate, calls
+
+
+@pytest.mark.parametrize("threshold", [0.37, 0.5, 3.0, 0.012])
+def test_bracket_search_monotone(threshold):
+    ev, calls = _counting(lambda g: g > threshold)
+    s = C.SearchSettings(points=5, rel_width=0.02)
+    b = C.bracket_search(ev, 0.5, s)
+    assert b.status == C.BRACKETED and b.monotone
+    assert b.failing <= threshold < b.passing  # the threshold lies inside the bracket
+    assert b.passing / b.failing - 1 <= 0.02 and b.width == pytest.approx(b.passing / b.failing - 1)
+    assert all(len(g) == 5 for _, g in calls) and [k for k, _ in calls] == list(range(len(calls)))
+    assert len(b.evaluations) == 5 * b.rounds == 5 * len(calls)
+    # the round-0 grid spans bound/span..bound*span
+    np.testing.assert_allclose(calls[0][1][[0, -1]], [0.05, 5.0])
+
+
+def test_bracket_search_extends_down_then_bisects():
+    ev, calls = _counting(lambda g: g > 1e-3)  # far below round 0 (0.05 .. 5): two extension rounds
+    b = C.bracket_search(ev, 0.5, C.SearchSettings(points=4))
+    assert b.status == C.BRACKETED and b.failing <= 1e-3 < b.passing
+    lows = [g.min() for _, g in calls]
+    assert lows[1] == pytest.approx(0.005) and lows[2] == pytest.approx(0.0005)  # a factor span per round
+
+
+def test_bracket_search_extends_up():
+    ev, _ = _counting(lambda g: g > 40.0)
+    b = C.bracket_search(ev, 0.5, C.SearchSettings(points=4))
+    assert b.status == C.BRACKETED and b.failing <= 40.0 < b.passing
+
+
+def test_bracket_search_non_monotone():
+    """A failing island above a passing region: the boundary is the top of the island, flagged non-monotone."""
+    ev, _ = _counting(lambda g: (g > 0.1) & ~((g > 0.9) & (g < 1.3)))
+    b = C.bracket_search(ev, 0.5, C.SearchSettings(points=7, rel_width=0.01))
+    assert b.status == C.BRACKETED and not b.monotone
+    assert b.failing < 1.3 <= b.passing and b.passing / b.failing - 1 <= 0.01
+
+
+def test_bracket_search_never_fails_down_to_the_limit():
+    ev, calls = _counting(lambda g: np.ones(g.shape, bool))
+    b = C.bracket_search(ev, 2.0, C.SearchSettings(points=3, limit=1e-4))
+    assert b.status == C.NO_FAILURE and b.failing is None
+    assert b.passing == pytest.approx(2.0 * 1e-4) and b.lo_limit == pytest.approx(2e-4)
+    assert min(g.min() for _, g in calls) == pytest.approx(2e-4)  # it stopped exactly at the limit
+    assert math.isnan(b.width)
+
+
+def test_bracket_search_never_passes_and_round_limit():
+    ev, _ = _counting(lambda g: np.zeros(g.shape, bool))
+    b = C.bracket_search(ev, 1.0, C.SearchSettings(points=3, limit=1e-3))
+    assert b.status == C.NO_PASS and b.passing is None and b.failing == pytest.approx(1e3)
+    ev, calls = _counting(lambda g: g > 0.7)
+    b = C.bracket_search(ev, 0.5, C.SearchSettings(points=3, rel_width=1e-9, max_rounds=3))
+    assert b.status == C.ROUNDS_EXHAUSTED and len(calls) == 3 and b.failing <= 0.7 < b.passing
+    with pytest.raises(InputError, match="--limit"):
+        C.SearchSettings(limit=0.5).check()
+    with pytest.raises(InputError, match="--points"):
+        C.bracket_search(ev, 0.5, C.SearchSettings(points=1))
+
+
+# --- the horizon ----------------------------------------------------------------------------------------
+
+
+def _slowest_rate_by_roots(k2, k3, v=1.0):
+    """min(-Re r) over the roots of r^2 + k3 r + k2 v^2 (numpy.roots: an independent reference)."""
+    return float(np.min(-np.roots([1.0, k3, k2 * v * v]).real))
+
+
+@pytest.mark.parametrize("k3", [0.05, 0.3, 0.632, 1.0, 5.0, 40.0])
+@pytest.mark.parametrize("system", ["nhh", "nhnh"])
+def test_platform_rate_matches_the_closed_form_roots(system, k3):
+    from jaxmm.systems.theory import slowest_root_rate
+
+    want = _slowest_rate_by_roots(0.1, k3)  # paper k2 = 0.1, v = 1; complex roots below k3 = 0.632
+    assert C.loop_rate(system, "k3", k3) == pytest.approx(want, rel=1e-9)
+    assert C.loop_rate(system, "K1", k3) == pytest.approx(_slowest_rate_by_roots(0.1, 1.0), rel=1e-9)
+    assert float(slowest_root_rate(k3, 1e-8)) == pytest.approx(_slowest_rate_by_roots(1e-8, k3), rel=1e-6)
+
+
+def test_horizon_rule():
+    gains = np.geomspace(0.05, 5.0, 7)
+    t, rate, at = C.choose_horizon("nhh", "k3", gains)
+    want = min(_slowest_rate_by_roots(0.1, g) for g in gains)
+    assert rate == pytest.approx(want) and at == 5.0 and t == pytest.approx(C.N_TIME_CONSTANTS / want)
+    assert 0.0200 < rate < 0.0202  # the issue's "about 0.02 1/s at k3 = 5"
+    t, rate, _ = C.choose_horizon("nhnh", "Lambda", gains)  # the arm: Lambda's smallest eigenvalue
+    assert rate == 0.05 and t == pytest.approx(60.0)
+    assert C.choose_horizon("nhnh", "K2", [1.0, 10.0]) == (C.T_MIN, 2.0, 1.0)  # 1.5 s -> the floor
+    assert C.choose_horizon("nhh", "k3", [1e-4])[0] == C.T_MAX  # 60 000 s -> the cap
+    (w,) = C.horizon_warnings("nhh", "k3", gains, 10.0)  # the issue's 10 s horizon
+    assert "0.0201 1/s at k3 = 5" in w and "time constant 49.8 s" in w and "7 of 7" in w
+    assert C.horizon_warnings("nhh", "k3", gains, 150.0) == []
+
+
+def test_cli_defaults_mirror_the_study():
+    """--help imports no NumPy, so the CLI repeats the search defaults: they must agree."""
+    import dataclasses
+
+    from jaxmm.cli import conditions as cli_conditions
+
+    assert cli_conditions.SEARCH_DEFAULTS == dataclasses.asdict(C.SearchSettings())
+    assert (cli_conditions.N_TIME_CONSTANTS, cli_conditions.T_MIN, cli_conditions.T_MAX) == (
+        C.N_TIME_CONSTANTS, C.T_MIN, C.T_MAX)  # fmt: skip
+
+
+def test_lyapunov_statements_are_counts():
+    none = C.LyapunovCount(runs=42, with_increase=0, violating=0, other_only=0, satisfying=0, violating_runs=18,
+                           by_condition={})  # fmt: skip
+    assert none.statement("K2 > Kmax^2/2") == "no increase observed in 42 runs (18 of them violate K2 > Kmax^2/2)"
+    some = C.LyapunovCount(runs=42, with_increase=5, violating=3, other_only=1, satisfying=1, violating_runs=18,
+                           by_condition={})  # fmt: skip
+    assert some.statement("k3 > 1/2") == ("increase in 5 of 42 runs: 3 violate k3 > 1/2, 1 violate another "
+                                          "condition only, 1 satisfy every condition")  # fmt: skip
+
+
+def test_lyapunov_count_from_stores():
+    """Counts from the stores' lyapunov_increase_fraction and conditions_violated bits (k3 is bit 0, K2 bit 3)."""
+    ds = xr.Dataset(dict(lyapunov_increase_fraction=(("g", "sample"), [[0.1, 0.0], [0.2, 0.0], [0.0, 0.3]]),
+                         conditions_violated=(("g", "sample"), [[8, 8], [0, 1], [0, 9]])))  # fmt: skip
+    got = C._lyapunov_count([ds], "nhnh", "K2")
+    assert (got.runs, got.with_increase, got.violating, got.other_only, got.satisfying, got.violating_runs) == (
+        6, 3, 2, 0, 1, 3)  # fmt: skip
+    assert got.by_condition["K2 > Kmax^2/2"] == 2 and got.by_condition["k3 > 1/2"] == 1

@@ -13,6 +13,7 @@ import xarray as xr
 
 from jaxmm.report import maps as M
 from jaxmm.report import render as R
+from jaxmm.studies.sweep.store import dim_name
 from jaxmm.systems.theory import bit_texts
 
 OUTCOMES = ["converged", "not converged in time", "diverged", "left Frenet validity", "singular K_l/J",
@@ -23,13 +24,15 @@ TAU = {"nhnh": ["tau_R", "tau_L", "tau_1", "tau_w"], "nhh": ["tau_R", "tau_L", "
 def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
     """A Dataset laid out like jaxmm.studies.sweep.store.open_results (random metrics, no simulation).
 
-    ``grid``: {key: (values, scale)}; ``samples``: {key: values along "sample"}.
+    ``grid``: {key: (values, scale)}; ``samples``: {key: values along "sample"}. Named as the store names
+    them: ``gains.k3`` -> dimension ``gains_k3`` with the key as its ``key`` attribute.
     """
-    grid = grid or {}
+    grid = {dim_name(k): (v, sc, k) for k, (v, sc) in (grid or {}).items()}
+    samples = {dim_name(k): (v, k) for k, v in samples.items()} if samples else None
     rng = np.random.default_rng(seed)
     dims = list(grid) + (["sample"] if samples else [])
-    n_s = len(next(iter(samples.values()))) if samples else 0
-    shape = tuple(len(v) for v, _ in grid.values()) + ((n_s,) if samples else ())
+    n_s = len(next(iter(samples.values()))[0]) if samples else 0
+    shape = tuple(len(v) for v, _, _ in grid.values()) + ((n_s,) if samples else ())
     tau = TAU[system]
     sub = lambda: ((*dims, "subsystem"), rng.random((*shape, 2)))
     outcome = np.where(rng.random(shape) < p_converged, 0, rng.integers(1, 6, shape)).astype(np.int32)
@@ -44,11 +47,11 @@ def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
         peak_tau=((*dims, "tau"), rng.uniform(1, 100, (*shape, len(tau)))),
         conditions_violated=(dims, np.zeros(shape, np.int32)),
     )  # fmt: skip
-    coords = {k: np.asarray(v, float) for k, (v, _) in grid.items()}
+    coords = {k: np.asarray(v, float) for k, (v, _, _) in grid.items()}
     coords.update(subsystem=["platform", "arm"], tau=tau)
     if samples:
         coords["sample"] = np.arange(n_s)
-        coords.update({k: ("sample", np.asarray(v, float)) for k, v in samples.items()})
+        coords.update({k: ("sample", np.asarray(v, float), dict(key=key)) for k, (v, key) in samples.items()})
     attrs = dict(spec_toml=f'description = "synthetic"\n[sweep]\nsystem = "{system}"\n', description="synthetic",
                  system=system, mode="dynamic", t_final=1.0, dt_used=1e-3, precision="float64",
                  coriolis="christoffel", correction=1, outcome_names=json.dumps(OUTCOMES),
@@ -56,8 +59,8 @@ def synth(grid=None, samples=None, *, system="nhnh", seed=0, p_converged=0.6):
                  complete=1)  # fmt: skip
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
     ds["conditions_violated"].attrs["condition_texts"] = json.dumps(bit_texts(system))
-    for k, (_, scale) in grid.items():
-        ds[k].attrs.update(scale=scale, relative=0)
+    for k, (_, scale, key) in grid.items():
+        ds[k].attrs.update(scale=scale, relative=0, key=key)
     return ds
 
 
@@ -163,9 +166,9 @@ def test_best_rows_pick_the_known_best_converged_run():
     coords, values = M.flatten(M.unit_metrics(ds), ds)
     best = {b["metric"]: b for b in M.best_rows(coords, values)}
     r, s, t = best["max convergence rate"], best["min settling time"], best["min peak torque"]
-    assert r["value"] == 7.0 and r["coords"] == {"gains.K2": 100.0, "gains.k3": 1.0}
-    assert s["value"] == 0.7 and s["coords"] == {"gains.K2": 1.0, "gains.k3": 3.0}
-    assert t["value"] == 3.0 and t["coords"] == {"gains.K2": 10.0, "gains.k3": 0.3}
+    assert r["value"] == 7.0 and r["coords"] == {"gains_K2": 100.0, "gains_k3": 1.0}
+    assert s["value"] == 0.7 and s["coords"] == {"gains_K2": 1.0, "gains_k3": 3.0}
+    assert t["value"] == 3.0 and t["coords"] == {"gains_K2": 10.0, "gains_k3": 0.3}
     ds["outcome"][:] = 1
     coords, values = M.flatten(M.unit_metrics(ds), ds)
     assert all(b["index"] is None for b in M.best_rows(coords, values))
@@ -176,16 +179,16 @@ def test_best_rows_with_samples_rank_grid_points_by_their_worst_sample():
     ds["outcome"][:] = 0
     ds["rate"][:] = np.array([[5.0, 5.0, 0.1], [1.0, 1.0, 1.0]])[..., None]
     coords, values = M.flatten(M.unit_metrics(ds), ds)
-    assert list(coords) == ["gains.K2"] and values["rate"].tolist() == [0.1, 1.0]
+    assert list(coords) == ["gains_K2"] and values["rate"].tolist() == [0.1, 1.0]
     best = M.best_rows(coords, values)[0]
-    assert best["coords"] == {"gains.K2": 10.0} and best["value"] == 1.0
+    assert best["coords"] == {"gains_K2": 10.0} and best["value"] == 1.0
     # pure Monte-Carlo: one unit per sample, with the sampled values as coordinates
     mc = synth(None, {"init.l": [0.1, 0.2, 0.3]})
     mc["outcome"][:] = 0
     mc["rate"][:] = np.array([1.0, 4.0, 2.0])[:, None]
     coords, values = M.flatten(M.unit_metrics(mc), mc)
     best = M.best_rows(coords, values)[0]
-    assert best["coords"] == {"sample": 1, "init.l": 0.2}
+    assert best["coords"] == {"sample": 1, "init_l": 0.2}
 
 
 def test_theoretical_boundaries():
@@ -232,7 +235,8 @@ def test_three_grid_axes_facet_and_say_so():
                 "gains.k3": (np.linspace(0.1, 3, 8), "lin")}, {"gains.K2": [1.0, 50.0]})  # fmt: skip
     rep, page, md = _render(ds)
     names = [f.name for f in rep.figures]
-    assert names[:4] == ["outcomes.png", "roa_map.png", "roa_samples.png", "rate_map.png"]
+    assert names[:5] == ["outcomes.png", "roa_map.png", "roa_samples.png", "rate_map_platform.png",
+                         "rate_map_arm.png"]  # fmt: skip
     assert {"line_x0_th1.png", "line_x0_th2.png", "line_gains_k3.png"} <= set(names)
     roa = rep.figures[1]
     assert "first 6 of 8 values of gains.k3" in roa.caption
@@ -249,8 +253,9 @@ def test_unsorted_and_single_valued_axes():
     ds["outcome"][:] = 0
     ds["rate"][:] = np.array([3.0, 1.0, 0.3])[:, None, None]
     rep, page, md = _render(ds)
-    assert [f.name for f in rep.figures][:3] == ["outcomes.png", "rate_map.png", "line_gains_K1.png"]
-    line = rep.figures[2].fig.axes[0].get_lines()[0]
+    assert [f.name for f in rep.figures][:4] == ["outcomes.png", "rate_map_platform.png", "rate_map_arm.png",
+                                                 "line_gains_K1.png"]  # fmt: skip
+    line = rep.figures[3].fig.axes[0].get_lines()[0]
     assert line.get_xdata().tolist() == [0.3, 1.0, 3.0] and line.get_ydata().tolist() == [0.3, 1.0, 3.0]
 
 
@@ -261,7 +266,7 @@ def test_rate_map_draws_the_empirical_kmax_boundary():
     ds["max_kl_norm"][0, 0] = 6.0  # Kmax = 6: K2 = 18
     ds["outcome"][1, 1] = 5
     ds["max_kl_norm"][1, 1] = 50.0  # a numerically unresolved run's K_l takes no part
-    item = M.rate_map(ds, "gains.K2", "gains.k3", M.kmax(ds), {})
+    item = M.rate_map(ds, "gains_K2", "gains_k3", M.kmax(ds), {})
     ax = item.fig.axes[0]
     assert ax.get_xscale() == "log" and ax.get_yscale() == "log"  # list of positives over a factor 10
     xs = [ln.get_xdata()[0] for ln in ax.get_lines() if len(set(ln.get_xdata())) == 1]
@@ -273,14 +278,14 @@ def test_rate_map_draws_the_empirical_kmax_boundary():
 def test_relative_axis_boundary_is_a_factor_of_the_baseline():
     ds = synth({"gains.k3": ([0.25, 1.0, 4.0], "list"), "gains.K1": ([0.001, 1.0], "list")})
     # the store records each relative axis's baseline on its coordinate (test_sweep checks it does)
-    ds["gains.k3"].attrs.update(relative=1, baseline=2.0)
-    ds["gains.K1"].attrs.update(relative=1, baseline=100.0)
+    ds["gains_k3"].attrs.update(relative=1, baseline=2.0)
+    ds["gains_K1"].attrs.update(relative=1, baseline=100.0)
     base = M.baseline_values(ds)
-    assert base == {"gains.k3": 2.0, "gains.K1": 100.0}
-    ((v, label),) = M.axis_boundaries(ds, "gains.k3", math.nan, base)[0]
+    assert base == {"gains_k3": 2.0, "gains_K1": 100.0}
+    ((v, label),) = M.axis_boundaries(ds, "gains_k3", math.nan, base)[0]
     assert v == 0.25 and "factor of the baseline 2" in label
-    assert M.axis_boundaries(ds, "gains.K1", math.nan, base)[0][0][0] == pytest.approx(0.005)
-    bounds, notes = M.axis_boundaries(ds, "gains.k3", math.nan, {})  # baseline unknown: say so, draw nothing
+    assert M.axis_boundaries(ds, "gains_K1", math.nan, base)[0][0][0] == pytest.approx(0.005)
+    bounds, notes = M.axis_boundaries(ds, "gains_k3", math.nan, {})  # baseline unknown: say so, draw nothing
     assert bounds == [] and "baseline is unknown" in notes[0]
 
 
@@ -394,7 +399,7 @@ def test_real_sweep_report_markdown(real_report):
     listed = re.findall(r"\]\(([^)]+)\)", index)
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", body)
     assert listed == images == [f["name"] for f in res["figures"]]
-    assert {"outcomes.png", "roa_samples.png", "rate_map.png", "pareto.png"} <= set(listed)
+    assert {"outcomes.png", "roa_samples.png", "rate_map_platform.png", "rate_map_arm.png", "pareto.png"} <= set(listed)
     for name in images:
         assert (rep / name).is_file() and (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert SPEC.strip() in md  # the sweep file verbatim
@@ -445,3 +450,149 @@ def test_violated_conditions_names_each_broken_sufficient_condition():
     unknown = np.array([np.nan, np.nan])  # Kmax unknown: K2 not judged
     assert violation_bits("nhnh", "dynamic", both, unknown)[1] == 0b0111
     assert violation_bits("nhnh", "kinematic", both, np.array([3.3, 3.3]))[1] == 0b0101
+
+
+# --- what a reader concludes: honest colour scales, reasons for blanks, separate rates -------------------------
+def _rate_grid(rates_platform, rates_arm=None):
+    """A 3 x 3 gain grid (k2 x k3, dynamic nhnh) with given platform and arm rates, all converged."""
+    ds = synth({"gains.k2": (np.geomspace(0.01, 1.0, 3), "log"), "gains.k3": (np.geomspace(0.25, 4.0, 3), "log")})
+    ds["outcome"][:] = 0
+    ds["rate"][..., 0] = rates_platform
+    ds["rate"][..., 1] = 2.0 if rates_arm is None else rates_arm
+    ds["initial_error"][:] = 1.0
+    ds["final_error"][:] = 1e-4
+    return ds
+
+
+def _has_colorbar(fig):
+    return any(ax.get_label() == "<colorbar>" for ax in fig.axes)
+
+
+def test_uniform_rate_map_is_said_in_words():
+    """0.1127 +- 1e-6 everywhere (the roa_platform_line case) is one number, not a colour pattern."""
+    noise = np.random.default_rng(0).uniform(-1e-6, 1e-6, (3, 3))
+    item = M.rate_map(_rate_grid(0.1127 + noise), "gains_k2", "gains_k3", math.nan, {}, subsystem="platform")
+    assert item.fig.axes[0].get_title() == "0.1127 1/s everywhere (spread < 1e-05)"
+    assert not _has_colorbar(item.fig) and "no colour scale" in item.caption
+    varied = M.rate_map(_rate_grid(np.linspace(0.1, 0.9, 9).reshape(3, 3)), "gains_k2", "gains_k3", math.nan, {},
+                        subsystem="platform")  # fmt: skip
+    assert _has_colorbar(varied.fig) and "everywhere" not in varied.caption
+    cb = next(ax for ax in varied.fig.axes if ax.get_label() == "<colorbar>")
+    varied.fig.canvas.draw()
+    assert cb.yaxis.get_offset_text().get_text() == ""  # no "1e-6+1.127e-1" offset label
+    assert M.uniform_value([1.0, 1.0 + 2e-3]) is None
+    assert M.uniform_value([1.0, 1.0 + 5e-4]) == pytest.approx((1.00025, 5e-4))
+
+
+def test_platform_and_arm_rates_are_mapped_apart():
+    """A sweep over platform gains whose arm is slower: the slower rate is flat, the platform's is not."""
+    plat = np.linspace(0.05, 0.9, 9).reshape(3, 3)
+    ds = _rate_grid(plat, rates_arm=0.01)
+    rep = R.build(ds)
+    names = [f.name for f in rep.figures]
+    assert "rate_map_platform.png" in names and "rate_map_arm.png" in names and "rate_map.png" not in names
+    m = M.run_metrics(ds)
+    np.testing.assert_array_equal(m["rate_platform"].values, plat)
+    np.testing.assert_array_equal(m["rate_arm"].values, np.full((3, 3), 0.01))
+    np.testing.assert_array_equal(m["rate"].values, np.full((3, 3), 0.01))  # the slower: what hid the platform
+    line = next(f for f in rep.figures if f.name == "line_gains_k2.png")
+    labels = [ln.get_label() for ln in line.fig.axes[0].get_lines()]
+    assert "platform median" in labels and "arm median" in labels
+
+
+def test_cells_without_a_rate_say_why():
+    ds = _rate_grid(np.full((3, 3), 0.3), rates_arm=np.nan)
+    ds["initial_error"][0, 0, 0] = 0.0  # started on the path
+    ds["rate"][0, 0, 0] = np.nan
+    ds["final_error"][..., 1] = 1e-14  # the arm at the floor before the tail
+    ds["final_error"][2, 2, 1] = 1e-3  # ... except one, whose rate is NaN for another reason
+    np.testing.assert_array_equal(M.no_rate_reason(ds, "platform"), [[0, -1, -1], [-1, -1, -1], [-1, -1, -1]])
+    arm = M.no_rate_reason(ds, "arm")
+    assert arm[2, 2] == 2 and np.all(np.delete(arm.ravel(), 8) == 1)
+    item = M.rate_map(ds, "gains_k2", "gains_k3", math.nan, {}, subsystem="arm")
+    assert "reached the floor before the tail" in _labels(item.fig) and "no rate fitted" in _labels(item.fig)
+    assert "no rate in any cell" in " ".join(t.get_text() for t in item.fig.axes[0].texts)
+    plat = M.rate_map(ds, "gains_k2", "gains_k3", math.nan, {}, subsystem="platform")
+    assert "started on the path" in _labels(plat.fig)
+    assert "on path" in [t.get_text() for t in plat.fig.axes[0].texts]
+
+
+def test_log_axis_tick_labels_do_not_overlap():
+    """The rates map of rates_samson_k2_k3.toml: 9 log-spaced k2 values between 0.01 and 1."""
+    ds = synth({"gains.k2": (np.geomspace(0.01, 1.0, 9), "log"), "gains.k3": (np.geomspace(0.25, 4.0, 9), "log")})
+    item = M.rate_map(ds, "gains_k2", "gains_k3", math.nan, {}, subsystem="platform")
+    fig, ax = item.fig, item.fig.axes[0]
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    boxes = [t.get_window_extent(r) for t in ax.get_xticklabels() if t.get_text() and t.get_visible()]
+    assert len(boxes) >= 3
+    assert all(a.x1 < b.x0 for a, b in zip(boxes, boxes[1:], strict=False))  # left to right, no overlap
+    assert ax.get_xticklabels()[0].get_text() == "0.01"  # the first swept value keeps its label
+
+
+def test_boundary_at_the_edge_of_the_swept_range_has_no_legend_entry():
+    """Lambda = 1, 2, 4: the boundary 1/2 lies below the swept values; the note says so and no legend names it."""
+    ds = synth({"gains.k2": (np.geomspace(0.05, 1.0, 4), "log"), "gains.Lambda": ([1.0, 2.0, 4.0], "list")})
+    item = M.rate_map(ds, "gains_k2", "gains_Lambda", math.nan, {}, subsystem="arm")
+    assert "Lambda = 1/2" not in _labels(item.fig)
+    assert "outside the swept range (not drawn): Lambda = 1/2" in item.caption
+    inside = synth({"gains.k2": (np.geomspace(0.05, 1.0, 4), "log"), "gains.Lambda": ([0.2, 1.0, 4.0], "list")})
+    assert "Lambda = 1/2" in _labels(M.rate_map(inside, "gains_k2", "gains_Lambda", math.nan, {}).fig)
+
+
+def test_report_text_fixes():
+    ds = synth({"gains.k2": (np.geomspace(0.05, 1.0, 4), "log"), "gains.Lambda": ([1.0, 2.0, 4.0], "list")})
+    ds.attrs["mode"] = "kinematic"
+    ds["outcome"][:] = 0
+    rep, page, md = _render(ds)
+    assert "What was swept" not in md and "&gt;" not in md and "Lambda > I/2" in md
+    heads = [b.content for b in rep.blocks if b.kind == "h2"]
+    assert "Region of attraction" not in heads  # no initial-condition axes, no samples: no empty heading
+    best = next(b.content for b in rep.blocks if b.kind == "table" and b.content.header[0] == "metric")
+    assert all(row[-1] == "n/a" for row in best.rows[:2])  # no "peak input 0" in kinematic mode
+    assert R._md_text("a <b>tag</b> and K2 > 1") == "a &lt;b>tag&lt;/b> and K2 > 1"
+    with_ic = synth({"init.l": (np.linspace(-1, 1, 3), "lin"), "init.theta_err": (np.linspace(-1, 1, 3), "lin")})
+    assert "Region of attraction" in [b.content for b in R.build(with_ic).blocks if b.kind == "h2"]
+
+
+def test_representative_runs_pick_best_worst_and_both_sides_of_a_boundary():
+    ds = synth({"gains.K2": ([1.0, 10.0, 100.0], "log"), "gains.k3": ([0.3, 1.0, 3.0], "list")})
+    ds["outcome"][:] = np.array([[1, 2, 0], [1, 0, 0], [1, 0, 0]])  # converged from k3 = 1 on, but (1, 1.0)
+    ds["rate"][..., 0] = np.array([[0.1, 0.1, 0.5], [0.1, 0.7, 0.2], [0.1, 0.3, 0.4]])
+    ds["rate"][..., 1] = 5.0
+    ds["initial_error"][:] = 1.0
+    ds["final_error"][:] = 0.5
+    ds["final_error"][0, 1] = 40.0  # the diverged run: the worst
+    picks = {p["name"]: p for p in M.representative_runs(ds)}
+    assert picks["best"]["at"] == {"gains.K2": 10.0, "gains.k3": 1.0}
+    assert picks["worst"]["at"] == {"gains.K2": 1.0, "gains.k3": 1.0}
+    a, b = picks["boundary_not_converged"], picks["boundary_converged"]
+    pa, pb = a["pos"], b["pos"]
+    moved = [d for d in pa if pa[d] != pb[d]]
+    assert len(moved) == 1 and abs(pa[moved[0]] - pb[moved[0]]) == 1  # neighbours along one grid axis
+    assert (
+        ds["outcome"].values[pa["gains_K2"], pa["gains_k3"]]
+        != 0
+        == ds["outcome"].values[pb["gains_K2"], pb["gains_k3"]]
+    )
+    mc = synth({"gains.K2": ([1.0, 10.0], "log")}, {"init.l": [0.1, 0.2]})
+    assert all("sample" in p["at"] for p in M.representative_runs(mc))
+    ds["outcome"][:] = 5  # numerically unresolved everywhere: nothing worth re-running
+    assert M.representative_runs(ds) == []
+
+
+def test_report_embeds_re_run_rollouts(tmp_path):
+    ds = synth({"gains.K2": ([1.0, 10.0, 100.0], "log"), "gains.k3": ([0.3, 1.0, 3.0], "list")})
+    picks = M.representative_runs(ds)
+    png = R._png_bytes(M.outcome_bars(ds).fig)
+    done = [dict(name=p["name"], dir=f"x/{p['name']}", path=f"rollouts/{p['name']}/errors.png", png=png,
+                 summary="converged") for p in picks]  # fmt: skip
+    rep = R.build(ds, done, "out/sw")
+    rolls = [f for f in rep.figures if f.name.startswith("rollouts/")]
+    assert [f.name for f in rolls] == [d["path"] for d in done] and all(f.png == png for f in rolls)
+    assert "jaxmm inspect out/sw --at gains.K2=" in rolls[0].caption
+    page = R.to_html(rep, {f.name: f.png if f.fig is None else b"" for f in rep.figures})
+    assert page.count("data:image/png;base64,") == len(rep.figures)
+    listed = R.build(ds)  # not re-run: the commands are listed instead
+    assert not [f for f in listed.figures if f.name.startswith("rollouts/")]
+    assert any(b.kind == "p" and "Re-run it with: jaxmm inspect DIR" in b.content for b in listed.blocks)

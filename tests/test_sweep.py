@@ -365,8 +365,8 @@ def test_nhnh_sweep_has_lyapunov_increases(nhnh_sweep):
     """With k3 = -2 (k3 > 1/2 violated) V rises once the velocity error has decayed (the platform
     starts at the reference speed v = 1, so that error is small), so the count above is exercised."""
     frac = nhnh_sweep["ds"]["lyapunov_increase_fraction"]
-    assert float(frac.sel({"gains.k3": -2.0}).min()) > 0
-    assert float(frac.sel({"gains.k3": 1.0}).max()) == 0
+    assert float(frac.sel(gains_k3=-2.0).min()) > 0
+    assert float(frac.sel(gains_k3=1.0).max()) == 0
 
 
 # =============================================================================================
@@ -375,13 +375,15 @@ def test_nhnh_sweep_has_lyapunov_increases(nhnh_sweep):
 def test_store_layout(nhnh_sweep):
     spec, ds, out = nhnh_sweep["spec"], nhnh_sweep["ds"], nhnh_sweep["out"]
     assert spec.n_runs == 8 and spec.n_chunks == 4
-    assert ds["final_error"].dims == ("gains.k3", "x0.th1", "sample", "subsystem")
-    assert ds["peak_tau"].dims == ("gains.k3", "x0.th1", "sample", "tau")
-    assert ds["outcome"].dims == ("gains.k3", "x0.th1", "sample")
-    np.testing.assert_array_equal(ds["gains.k3"].values, [-2.0, 1.0])
-    np.testing.assert_array_equal(ds["x0.th1"].values, [-0.1, 0.1])
-    np.testing.assert_array_equal(ds["init.l"].values, spec.samples()["init.l"])
-    assert ds["init.l"].dims == ("sample",)
+    # dimensions named for keyword selection (gains.k3 -> gains_k3), the sweep file's key kept as an attribute
+    assert ds["final_error"].dims == ("gains_k3", "x0_th1", "sample", "subsystem")
+    assert ds["peak_tau"].dims == ("gains_k3", "x0_th1", "sample", "tau")
+    assert ds["outcome"].dims == ("gains_k3", "x0_th1", "sample")
+    np.testing.assert_array_equal(ds["gains_k3"].values, [-2.0, 1.0])
+    np.testing.assert_array_equal(ds["x0_th1"].values, [-0.1, 0.1])
+    np.testing.assert_array_equal(ds["init_l"].values, spec.samples()["init.l"])
+    assert ds["init_l"].dims == ("sample",)
+    assert [ds[d].attrs["key"] for d in ("gains_k3", "x0_th1", "init_l")] == ["gains.k3", "x0.th1", "init.l"]
     assert list(ds["subsystem"].values) == ["platform", "arm"]
     assert list(ds["tau"].values) == ["tau_R", "tau_L", "tau_1", "tau_w"]
     assert ds.attrs["spec_toml"] == nhnh_sweep["spec_path"].read_text()
@@ -402,7 +404,7 @@ def test_results_follow_the_run_order(nhnh_sweep):
     spec, ds = nhnh_sweep["spec"], nhnh_sweep["ds"]
     e0 = ds["initial_error"]
     # The platform starts at (l, theta~) = (the run's sample of init.l, 0.1).
-    want = np.hypot(ds["init.l"].values, THETA_ERR)
+    want = np.hypot(ds["init_l"].values, THETA_ERR)
     np.testing.assert_allclose(e0.sel(subsystem="platform").values, np.broadcast_to(want, (2, 2, 2)), rtol=1e-12)
     assert abs(want[0] - want[1]) > 1e-3
     # The arm's start depends on x0.th1 only: equal along k3 and the samples, different along th1.
@@ -416,8 +418,8 @@ def test_results_follow_the_run_order(nhnh_sweep):
     for i in range(spec.n_runs):
         ov = spec.overrides(i)
         k3, th1, smp = np.unravel_index(i, spec.shape)
-        assert ov["gains.k3"] == ds["gains.k3"].values[k3] and ov["x0.th1"] == ds["x0.th1"].values[th1]
-        assert ov["init.l"] == ds["init.l"].values[smp]
+        assert ov["gains.k3"] == ds["gains_k3"].values[k3] and ov["x0.th1"] == ds["x0_th1"].values[th1]
+        assert ov["init.l"] == ds["init_l"].values[smp]
 
 
 # =============================================================================================

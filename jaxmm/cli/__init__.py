@@ -5,7 +5,8 @@
     jaxmm sweep FILE.toml --out DIR [--resume] [--no-report] [--device auto|cpu|gpu]
                 [--scheduler local:N|ADDRESS | --shard I/N]     (see jaxmm.studies.sweep.dist and .shard)
     jaxmm sweep --merge DIR [--no-report]
-    jaxmm report DIR
+    jaxmm report DIR [--no-rollouts]
+    jaxmm inspect DIR --at KEY=VALUE ... --out OUT            (one rollout of a finished sweep, in full)
     jaxmm tune --system S --gains gains.k3,... --out DIR      (see jaxmm.studies.tune)
     jaxmm conditions --system S [--conditions k3,K1,...] --out DIR   (see jaxmm.studies.conditions)
 
@@ -26,10 +27,10 @@ import sys
 
 from .. import __version__
 from ..errors import InputError
-from . import conditions, simulate, sweep, tune
+from . import conditions, inspect, simulate, sweep, tune
 from ._common import PROG, Context, error
 
-COMMANDS = (simulate, sweep, tune, conditions)
+COMMANDS = (simulate, sweep, inspect, tune, conditions)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,7 +17,17 @@ PROG = "jaxmm"
 
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Help that shows every option's default and keeps the descriptions' line breaks."""
+    """Help that shows every option's default and keeps the descriptions' line breaks.
+
+    An option whose help already says its default in words ("(default: all)") is left as written, and so are
+    flags, required options and options without a default (a "(default: None)" or "(default: False)" says
+    nothing)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or action.required or action.default in (None, False, [], argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
 
 
 def add_command(sub, name: str, *, help: str, description: str, epilog: str | None = None):

@@ -125,8 +125,9 @@ def _fmt(v, spec=".4g"):
     return "n/a" if v is None else format(v, spec)
 
 
-def summary_line(diag: dict, summary: dict | None = None) -> str:
-    """One line: flags (and the outcome class), peak torques, margins, conditioning."""
+def summary_line(diag: dict, summary: dict | None = None, mode: str = "dynamic") -> str:
+    """One line: flags (and the outcome class), peak torques (n/a in kinematic mode, which computes none),
+    margins, conditioning."""
     if diag["flags"]:
         head = "FLAGGED: " + "; ".join(diag["flags"])
         if diag["first_flag_time"] is not None:
@@ -136,6 +137,8 @@ def summary_line(diag: dict, summary: dict | None = None) -> str:
     if summary and isinstance(summary.get("outcome"), str):
         head += f"; outcome: {summary['outcome']}"
     peaks = ", ".join(f"{n} {_fmt(v, '.3g')}" for n, v in diag["peak_tau"].items())
+    if mode == "kinematic":
+        peaks = "n/a (kinematic mode: no torques computed)"
     m = diag["matrix"] or "matrix"
     arm = f", arm {_fmt(diag['min_margin_arm'])}" if diag["min_margin_arm"] is not None else ""
     return (
@@ -167,9 +170,7 @@ def _title(args) -> str:
 
 
 def run(args, ctx) -> int:
-    import numpy as np
 
-    from ..io import json_safe, provenance, write_atomic, write_json_atomic
     from ..scenarios import apply_overrides, scenario
     from ..simulate import Simulator
     from ..systems import get_system
@@ -206,11 +207,34 @@ def run(args, ctx) -> int:
     # 2. Compute.
     with ctx.step("rollout", "compiling and running the rollout"):
         res = sim.run(x0=sc.x0, gains=sc.gains, plant=sc.plant, nominal=sc.nominal, task=sc.task)
+
+    # 3. Write: the trajectory, the figures, then run.json (its presence marks a complete run).
+    head = {
+        "command": [PROG, *ctx.argv],
+        "scenario": args.scenario,
+        "overrides": list(args.set),
+        "dt_requested": args.dt,
+        "save_dt_requested": args.save_dt,
+    }
+    written = write_run(out, sim=sim, res=res, sc=sc, title=_title(args), info=head, ctx=ctx)
+    ctx.say(f"finished in {time.perf_counter() - ctx.t0:.1f} s")
+    print_written(written)
+    return 0
+
+
+def write_run(out: Path, *, sim, res, sc, title: str, info: dict, ctx) -> dict:
+    """Write one rollout ``res`` (unbatched, of ``sim`` from scenario ``sc``) into ``out``: trajectory.npz, the
+    figures (:mod:`jaxmm.report.figures`) and run.json (``info``'s entries first, then what every run records;
+    written last, so its presence marks a complete run). Returns the paths, the diagnostics and the summary.
+    ``jaxmm simulate`` and ``jaxmm inspect`` both write through here."""
+    import numpy as np
+
+    from ..io import json_safe, provenance, write_atomic, write_json_atomic
+
+    system = sim.system
     with ctx.step("signals", "computing the error signals along the trajectory"):
         signals = sim.signals(res)
         desired_xy = _desired_platform_xy(sc.task.platform_path, signals["s_platform"])
-
-    # 3. Write: the trajectory, the figures, then run.json (its presence marks a complete run).
     clash = sorted(set(signals) & set(_RESERVED))
     if clash:  # pragma: no cover - guards against a future signal name
         raise RuntimeError(f"error signal names {clash} clash with the trajectory's own arrays")
@@ -228,9 +252,11 @@ def run(args, ctx) -> int:
 
     from ..report import figures  # matplotlib only here, at the edge
 
+    diag = _diagnostics_dict(res, system)
+    summ = _summary_dict(res)
     view = figures.TrajectoryView(
         system=system.name,
-        mode=args.mode,
+        mode=sim.mode,
         t=res.t,
         state=res.state,
         state_names=tuple(system.state_names),
@@ -238,30 +264,25 @@ def run(args, ctx) -> int:
         tau_names=tuple(system.tau_names),
         signals=signals,
         desired_xy=desired_xy,
-        title=_title(args),
+        title=title,
+        flags=dict(diag["first_flag_times"]),
     )
     fig_paths = []
-    names = figures.figure_names(system.name)
+    names = figures.figure_names(system.name, sim.mode)
     with ctx.step("figures", f"drawing {len(names)} figures"):
         for name, fig in figures.simulate_figures(view).items():
             fig_paths.append(figures.save_png(fig, out / name))
 
-    diag = _diagnostics_dict(res, system)
-    summ = _summary_dict(res)
-    info = {
-        "command": [PROG, *ctx.argv],
+    record = dict(info)
+    record.update({
         "system": system.name,
         "system_description": system.description,
-        "mode": args.mode,
-        "scenario": args.scenario,
-        "overrides": list(args.set),
-        "coriolis": args.coriolis,
+        "mode": sim.mode,
+        "coriolis": sim.coriolis,
         "rhs": res.field_kind,  # what evaluated the right-hand side: "generated (c)", "reference", ...
         "t_final": sim.t_final,
-        "dt_requested": args.dt,
         "dt_used": res.dt,
         "n_steps": sim.n_steps,
-        "save_dt_requested": args.save_dt,
         "save_interval": sim.save_every * res.dt,
         "n_saved": int(res.t.shape[0]),
         "state_names": list(system.state_names),
@@ -275,16 +296,19 @@ def run(args, ctx) -> int:
         "files": {"trajectory": TRAJECTORY_FILE, "figures": [p.name for p in fig_paths]},
         "timings_s": ctx.timings,
         "versions": provenance(),
-    }
-    write_json_atomic(out / RUN_FILE, info)
-    ctx.say(f"finished in {time.perf_counter() - ctx.t0:.1f} s")
+    })  # fmt: skip
+    write_json_atomic(out / RUN_FILE, record)
+    return dict(trajectory=traj_path, run=out / RUN_FILE, figures=fig_paths, diagnostics=diag, summary=summ,
+                mode=sim.mode)  # fmt: skip
 
-    print(f"trajectory: {traj_path}")
-    print(f"run info:   {out / RUN_FILE}")
-    for k, p in enumerate(fig_paths):
+
+def print_written(written: dict):
+    """The file locations and the one-line diagnostics of :func:`write_run`, on stdout."""
+    print(f"trajectory: {written['trajectory']}")
+    print(f"run info:   {written['run']}")
+    for k, p in enumerate(written["figures"]):
         print(f"{'figures:' if k == 0 else '':<12}{p}")
-    print(summary_line(diag, summ))
-    return 0
+    print(summary_line(written["diagnostics"], written["summary"], written["mode"]))
 
 
-__all__ = ["add_parser", "run", "summary_line"]
+__all__ = ["add_parser", "run", "summary_line", "write_run", "print_written"]

@@ -13,6 +13,9 @@ from ..errors import InputError
 from ..runtime import DEVICES
 from ._common import add_command, error
 
+NO_ROLLOUTS_HELP = ("do not re-run the report's representative rollouts (best, worst, one on each side of a boundary) "
+                    "into DIR/report/rollouts/; the report then lists the commands that would")  # fmt: skip
+
 
 def add_parser(sub):
     p = add_command(
@@ -26,6 +29,7 @@ def add_parser(sub):
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (required with FILE.toml)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR (on any scheduler)")
     p.add_argument("--no-report", action="store_true", help="do not render the report at the end")
+    p.add_argument("--no-rollouts", action="store_true", help=NO_ROLLOUTS_HELP)
     p.add_argument(
         "--device",
         default="auto",
@@ -59,6 +63,8 @@ def add_parser(sub):
         description="Render DIR/report/report.html and report.md from a finished sweep in DIR.",
     )
     r.add_argument("dir", type=Path, metavar="DIR", help="a sweep's output directory")
+    r.add_argument("--no-rollouts", action="store_true", help=NO_ROLLOUTS_HELP)
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress messages on stderr")
     r.set_defaults(func=run_report)
 
 
@@ -100,7 +106,7 @@ def run(args, ctx) -> int:
 
     shard = _check_sweep_args(args)
     if args.merge is not None:
-        return _merge(args)
+        return _merge(args, ctx)
     spec = load_spec(args.file)  # validates everything before any compute
     if args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out}: exists and is not a directory")
@@ -166,11 +172,11 @@ def run(args, ctx) -> int:
             "gathered by the client"
         )
     if not args.no_report:
-        return render(args.out)
+        return render(args.out, ctx, rollouts=not args.no_rollouts)
     return 0
 
 
-def _merge(args) -> int:
+def _merge(args, ctx) -> int:
     """--merge DIR: exit 0 when every chunk is there (COMPLETE written, report rendered), 1 naming the
     missing chunks and their shards otherwise, 2 when DIR holds no sweep."""
     from ..studies.sweep.run import merge_sweep
@@ -183,19 +189,54 @@ def _merge(args) -> int:
         return 1
     print(f"complete: {store.zarr_path} ({store.spec.n_runs} rollouts in {store.spec.n_chunks} chunks)")
     if not args.no_report:
-        return render(args.merge)
+        return render(args.merge, ctx, rollouts=not args.no_rollouts)
     return 0
 
 
-def render(out: Path) -> int:
-    """Open the finished sweep in ``out`` and write its report into ``out/report/``."""
+def render(out: Path, ctx=None, rollouts: bool = True) -> int:
+    """Open the finished sweep in ``out``, re-run its representative rollouts (unless ``rollouts`` is False)
+    and write its report into ``out/report/``."""
     from ..report.render import render_report
     from ..studies.sweep.store import open_results
 
-    info = render_report(open_results(out), out)
+    ds = open_results(out)
+    done = rerun_representatives(ds, out, ctx) if rollouts and ctx is not None else None
+    info = render_report(ds, out, rollouts=done)
     print(f"report: {info['html']}")
     return 0
 
 
+def rerun_representatives(ds, out: Path, ctx) -> list:
+    """Re-run the report's representative rollouts (:func:`jaxmm.report.maps.representative_runs`) with
+    ``jaxmm inspect``'s code into ``out/report/rollouts/<name>/``; returns what the report embeds."""
+    import dataclasses
+    import shutil
+
+    from ..report.maps import representative_runs
+    from ..report.render import REPORT_DIR, inspect_command
+    from .inspect import inspect_rollout
+
+    picks = representative_runs(ds)
+    if not picks:
+        return []
+    base = out / REPORT_DIR / "rollouts"
+    shutil.rmtree(base, ignore_errors=True)  # rollouts of an earlier rendering may be other picks
+    done, sims = [], {}
+    ctx.say(f"re-running {len(picks)} representative rollouts ({', '.join(p['name'] for p in picks)}) into {base}")
+    for p in picks:
+        d = base / p["name"]
+        quiet = dataclasses.replace(ctx, quiet=True)  # fresh timings per rollout
+        cmd = inspect_command(str(out), p["at"]).split()
+        r = inspect_rollout(out, p["at"], d, quiet, exact=True, command=cmd, sims=sims)
+        s = r["summary"]
+        line = (
+            f"{s['outcome']}; final errors platform {s['final_error']['platform']:.3g}, arm "
+            f"{s['final_error']['arm']:.3g}" + ("" if r["agrees"] else "; DIFFERS from the stored metrics")
+        )
+        done.append(dict(name=p["name"], dir=str(d), path=f"rollouts/{p['name']}/errors.png",
+                         png=(d / "errors.png").read_bytes(), summary=line))  # fmt: skip
+    return done
+
+
 def run_report(args, ctx) -> int:
-    return render(args.dir)
+    return render(args.dir, ctx, rollouts=not args.no_rollouts)

@@ -35,11 +35,14 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from ..errors import InputError
-from ..keys import parse_key
+from ..keys import key_units, parse_key
 from ..outcomes import CONVERGED, OUTCOME_COLORS, OUTCOMES, UNKNOWN_COLOR, UNRESOLVED, outcome_color
 
 SAMPLE = "sample"
+SUBSYSTEM_NAMES = ("platform", "arm")  # the store's subsystem labels, in order (jaxmm.summaries.SUBSYSTEMS)
+# A rate map whose finite values spread less than this fraction of their median is said in words, not drawn in
+# colours: the tail fit's rounding differs from cell to cell at about 1e-6 relative, far below anything physical.
+RATE_REL_TOL = 1e-3
 LABEL_DIMS = ("subsystem", "tau")
 MAX_FACETS = 6  # small multiples per figure; further values of the facet axis are left out (and said so)
 MAX_ROWS = 40  # rows of per-grid-point tables
@@ -90,6 +93,12 @@ def unresolved_code(ds) -> int:
     return names.index(OUTCOMES[UNRESOLVED]) if OUTCOMES[UNRESOLVED] in names else UNRESOLVED
 
 
+def key_of(ds, name: str) -> str:
+    """The sweep file's key of a dimension or coordinate (the store names ``gains.K2``'s dimension
+    ``gains_K2`` and keeps the key as its ``key`` attribute); the name itself where there is none."""
+    return str(ds[name].attrs.get("key", name)) if name in ds.variables else str(name)
+
+
 def axis_scale(ds, key: str) -> str:
     return str(ds[key].attrs.get("scale", "lin")) if key in ds.coords else "lin"
 
@@ -110,43 +119,17 @@ def use_log(ds, key: str) -> bool:
 
 
 def key_unit(key: str, system: str = "") -> str:
-    """Unit of an override key's value ("" for gains and unknown keys)."""
-    try:
-        k = parse_key(key)
-    except InputError:
-        return ""
-    group, name = k.group, k.name
-    if group == "init":
-        return {"l": "m", "s": "m", "theta_err": "rad"}.get(name, "")
-    if group == "x0":
-        if name in ("x", "y", "s"):
-            return "m"
-        if name == "th2":
-            return "m" if system == "nhh" else "rad"  # the RTR arm's second joint is prismatic
-        if name in ("theta", "th1", "th3", "psi"):
-            return "rad"
-        if name in ("v", "sdot"):
-            return "m/s"
-        if name == "th2dot":
-            return "m/s" if system == "nhh" else "rad/s"
-        if name.endswith("dot") or name in ("omega", "u1", "u2"):
-            return "rad/s"
-        return ""
-    if group in ("plant", "nominal", "params"):
-        if name.startswith("m"):
-            return "kg"
-        if name.startswith("I"):
-            return "kg m^2"
-        if name.startswith(("l", "r", "b", "d")):
-            return "m"
-    return ""
+    """Unit of an override key's value ("" for gains and unknown keys): :func:`jaxmm.keys.key_units`."""
+    return key_units(key, system)
 
 
 def axis_label(ds, key: str) -> str:
+    """``key [unit]`` of a dimension or coordinate, named by its sweep-file key."""
+    name = key_of(ds, key)
     if is_relative(ds, key):
-        return f"{key} [x baseline]"
-    unit = key_unit(key, str(ds.attrs.get("system", "")))
-    return f"{key} [{unit}]" if unit else key
+        return f"{name} [x baseline]"
+    unit = key_unit(name, str(ds.attrs.get("system", "")))
+    return f"{name} [{unit}]" if unit else name
 
 
 def fmt(v, digits: int = 4) -> str:
@@ -176,7 +159,9 @@ def run_metrics(ds):
 
     ``rate``: the slower subsystem's exponential rate (min over platform, arm,
     ignoring a NaN subsystem: its error fell below the fit floor), 1/s;
-    ``settling``: the later subsystem's settling time, s; ``torque``: the
+    ``rate_platform``, ``rate_arm``: each subsystem's own;
+    ``settling``: the later subsystem's settling time, s (``settling_platform``,
+    ``settling_arm``: each one's); ``torque``: the
     largest peak input over the tau names (N m; N for a prismatic joint);
     ``converged``; ``outcome``; ``lyapunov0``.
     """
@@ -189,6 +174,10 @@ def run_metrics(ds):
     torque = ds["peak_tau"].max("tau", skipna=True) if "tau" in ds["peak_tau"].dims else ds["peak_tau"]
     out = xr.Dataset(dict(rate=rate, settling=settling, torque=torque, converged=ds["outcome"] == CONVERGED,
                           outcome=ds["outcome"], lyapunov0=ds["lyapunov0"]))  # fmt: skip
+    if "subsystem" in ds["rate"].dims:
+        for j, name in enumerate(SUBSYSTEM_NAMES):
+            out[f"rate_{name}"] = ds["rate"].isel(subsystem=j, drop=True)
+            out[f"settling_{name}"] = ds["settling_time"].isel(subsystem=j, drop=True)
     return out.drop_vars([c for c in out.coords if c in LABEL_DIMS], errors="ignore")
 
 
@@ -205,6 +194,10 @@ def unit_metrics(ds):
     m = run_metrics(ds)
     if SAMPLE in m.dims and grid_dims(ds):
         agg = m[["rate"]].min(SAMPLE, skipna=True)
+        for name in SUBSYSTEM_NAMES:
+            if f"rate_{name}" in m:
+                agg[f"rate_{name}"] = m[f"rate_{name}"].min(SAMPLE, skipna=True)
+                agg[f"settling_{name}"] = m[f"settling_{name}"].max(SAMPLE, skipna=False)
         agg["settling"] = m["settling"].max(SAMPLE, skipna=False)
         agg["torque"] = m["torque"].max(SAMPLE, skipna=False)
         agg["converged"] = m["converged"].all(SAMPLE)
@@ -361,6 +354,87 @@ def best_rows(coords: dict, values: dict) -> list[dict]:
     return out
 
 
+# --- representative rollouts ----------------------------------------------------------------------
+def _at(ds, dims, pos) -> dict:
+    """``jaxmm inspect --at`` arguments of the rollout at index ``pos`` (one per run dim): {key: value}."""
+    out = {}
+    for d, i in zip(dims, pos, strict=True):
+        out["sample" if d == SAMPLE else key_of(ds, d)] = int(i) if d == SAMPLE else float(ds[d].values[i])
+    return out
+
+
+def representative_runs(ds, max_picks: int = 4) -> list[dict]:
+    """A few rollouts worth looking at one by one: the best converged (highest rate of the slower subsystem),
+    the worst (the largest final / initial error among the non-converged, else the slowest converged), and one
+    on each side of an empirical boundary (two neighbours along a grid axis, gain axes first, one converged
+    and one not).
+
+    Rows: ``name`` (file-safe), ``title``, ``why``, ``pos`` {dim: index} and ``at`` {key: value; "sample":
+    index}, what ``jaxmm inspect DIR --at KEY=VALUE ...`` takes. Numerically unresolved runs are never picked
+    (their numbers are not a solution). Computed from the Dataset alone.
+    """
+    dims = run_dims(ds)
+    m = run_metrics(ds)
+    conv = np.asarray(m["converged"].transpose(*dims).values, bool)
+    codes = np.asarray(m["outcome"].transpose(*dims).values).astype(int)
+    ok = (codes != unresolved_code(ds)) & (codes >= 0)
+    rate = np.asarray(m["rate"].transpose(*dims).values, float)
+    e0 = np.asarray(ds["initial_error"].max("subsystem").transpose(*dims).values, float)
+    e1 = np.asarray(ds["final_error"].max("subsystem").transpose(*dims).values, float)
+    names = outcome_names(ds)
+    picks = []
+
+    def add(name, title, why, flat):
+        pos = tuple(int(i) for i in np.unravel_index(int(flat), conv.shape))
+        if any(p["pos_t"] == pos for p in picks):
+            return
+        picks.append(dict(name=name, title=title, why=why, pos=dict(zip(dims, pos, strict=True)),
+                          at=_at(ds, dims, pos), pos_t=pos))  # fmt: skip
+
+    good = np.flatnonzero((conv & ok & np.isfinite(rate)).ravel())
+    if good.size:
+        i = good[np.argmax(rate.ravel()[good])]
+        add("best", "best: the highest rate", f"converged, the highest rate of the slower subsystem "
+            f"({fmt(rate.ravel()[i])} 1/s)", i)  # fmt: skip
+    bad = np.flatnonzero((~conv & ok).ravel())
+    if bad.size:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(np.isfinite(e1), e1 / np.maximum(e0, 1e-300), np.inf).ravel()
+        i = bad[np.argmax(ratio[bad])]
+        add("worst", "worst: the largest final / initial error", f"{outcome_label(int(codes.ravel()[i]), names)}, "
+            f"final / initial error {fmt(ratio[i])}", i)  # fmt: skip
+    elif good.size > 1:
+        i = good[np.argmin(rate.ravel()[good])]
+        add("worst", "worst: the lowest rate", f"every run converged; the lowest rate ({fmt(rate.ravel()[i])} 1/s)", i)
+    order = [d for d in dims if d != SAMPLE and is_gain(key_of(ds, d))] + [
+        d for d in dims if d != SAMPLE and not is_gain(key_of(ds, d))]  # fmt: skip
+    crossings = []  # (dim, lower position, upper position): neighbours along dim, one converged and one not
+    for d in order:
+        j = dims.index(d)
+        a = np.moveaxis(conv & ok, j, -1)
+        both = np.moveaxis(ok, j, -1)
+        change = (a[..., :-1] != a[..., 1:]) & both[..., :-1] & both[..., 1:]
+        hits = np.argwhere(change)
+        hits = hits[np.argsort(np.abs(np.arange(len(hits)) - (len(hits) - 1) / 2), kind="stable")]  # middle first
+        for h in hits:
+            lo = tuple(int(x) for x in np.insert(h[:-1], j, h[-1]))
+            crossings.append((d, lo, lo[:j] + (lo[j] + 1,) + lo[j + 1 :]))
+    taken = {p["pos_t"] for p in picks}
+    fresh = [c for c in crossings if c[1] not in taken and c[2] not in taken]  # show new rollouts where there are
+    if crossings:
+        d, *ends = (fresh or crossings)[0]
+        j, k = dims.index(d), key_of(ds, d)
+        for pos in ends:
+            c = bool(conv[pos])
+            add(f"boundary_{'converged' if c else 'not_converged'}",
+                f"at the empirical boundary along {k}: {'converged' if c else 'not converged'}",
+                f"{outcome_label(int(codes[pos]), names)} at {k} = {fmt(ds[d].values[pos[j]])}, its neighbour "
+                f"along {k} {'does not' if c else 'does'} converge", np.ravel_multi_index(pos, conv.shape))  # fmt: skip
+    for p in picks:
+        p.pop("pos_t")
+    return picks[:max_picks]
+
+
 def kmax(ds) -> float:
     """The largest ||K_l|| met in the sweep (empirical Kmax of Theorem 2); NaN if none is finite.
 
@@ -412,23 +486,25 @@ def boundaries(key: str, system: str, mode: str = "dynamic", k_max: float = math
 def axis_boundaries(ds, key: str, k_max: float, baselines: dict) -> tuple[list, list[str]]:
     """:func:`boundaries` of a sweep axis, and a note where they cannot be drawn."""
     system, mode = str(ds.attrs.get("system", "")), str(ds.attrs.get("mode", "dynamic"))
-    rel = is_relative(ds, key)
+    rel, name = is_relative(ds, key), key_of(ds, key)
     if rel and key not in baselines:
-        if boundaries(key, system, mode, k_max):
-            return [], [f"{key} is relative and its baseline is unknown: its theoretical boundary is not drawn"]
+        if boundaries(name, system, mode, k_max):
+            return [], [f"{name} is relative and its baseline is unknown: its theoretical boundary is not drawn"]
         return [], []
-    return boundaries(key, system, mode, k_max, baselines.get(key) if rel else None), []
+    return boundaries(name, system, mode, k_max, baselines.get(key) if rel else None), []
 
 
 # --- figures --------------------------------------------------------------------------------------
 @dataclasses.dataclass
 class FigureItem:
-    """One figure of the report: ``name`` (PNG file name), ``title``, ``fig`` and ``caption``."""
+    """One figure of the report: ``name`` (PNG file name, relative to the report directory), ``title``, ``fig``
+    and ``caption``; or, with ``fig`` None, ``png``: the bytes of a figure drawn elsewhere."""
 
     name: str
     title: str
-    fig: Figure
+    fig: Figure | None
     caption: str
+    png: bytes | None = None  # an image drawn elsewhere (fig None): a re-run rollout's, already on disk
 
 
 def new_figure(n_panels: int = 1, *, ncols: int | None = None, panel_size=(5.6, 4.2)):
@@ -448,7 +524,7 @@ def facet_layout(ds, plot_dims) -> tuple[list[tuple[dict, str]], list[str]]:
     Returns ([(isel dict, panel label)], notes); samples are left to the caller.
     """
     others = [d for d in grid_dims(ds) if d not in plot_dims]
-    notes = [f"{d} fixed at its first value {fmt(ds[d].values[0])}" for d in others[1:]]
+    notes = [f"{key_of(ds, d)} fixed at its first value {fmt(ds[d].values[0])}" for d in others[1:]]
     base = {d: 0 for d in others[1:]}
     if not others:
         return [(base, "")], notes
@@ -456,8 +532,8 @@ def facet_layout(ds, plot_dims) -> tuple[list[tuple[dict, str]], list[str]]:
     n = ds.sizes[facet]
     m = min(n, MAX_FACETS)
     if n > m:
-        notes.insert(0, f"small multiples over the first {m} of {n} values of {facet}")
-    return [({**base, facet: i}, f"{facet} = {fmt(ds[facet].values[i])}") for i in range(m)], notes
+        notes.insert(0, f"small multiples over the first {m} of {n} values of {key_of(ds, facet)}")
+    return [({**base, facet: i}, f"{key_of(ds, facet)} = {fmt(ds[facet].values[i])}") for i in range(m)], notes
 
 
 def _edges(values, log: bool) -> np.ndarray:
@@ -570,7 +646,13 @@ def value_ticks(ax, which: str, values, log: bool):
     if v.size > 12:
         return
     axis = ax.xaxis if which == "x" else ax.yaxis
-    axis.set_ticks(v, labels=[tick_label(x) for x in v])
+    labels = [tick_label(x) for x in v]
+    if which == "x":  # side by side: label every k-th tick where all would not fit (about 13 digits per inch)
+        width_in = ax.get_position().width * ax.get_figure().get_figwidth()
+        need = sum(len(t) + 2 for t in labels)
+        k = max(1, math.ceil(need / max(0.75 * 13 * width_in, 1.0)))
+        labels = [t if i % k == 0 else "" for i, t in enumerate(labels)]
+    axis.set_ticks(v, labels=labels)
     if log:
         axis.set_minor_locator(NullLocator())
 
@@ -608,11 +690,12 @@ def roa_grid_map(ds, xdim: str, ydim: str) -> FigureItem:
     if SAMPLE in ds.dims:
         notes.insert(0, f"each cell shows the most frequent class over its {ds.sizes[SAMPLE]} samples "
                         "(ties: the more severe class)")  # fmt: skip
-    fig.suptitle(_title(ds, f"Region of attraction: outcome over {xdim} and {ydim}"), fontsize=11)
+    kx, ky = key_of(ds, xdim), key_of(ds, ydim)
+    fig.suptitle(_title(ds, f"Region of attraction: outcome over {kx} and {ky}"), fontsize=11)
     name = "roa_map.png"
-    return FigureItem(name, f"Region of attraction over {xdim} x {ydim}", fig,
-                      _caption(f"Outcome class of each rollout over the initial-condition axes {xdim} (x) and "
-                               f"{ydim} (y); colours name the classes.", notes))  # fmt: skip
+    return FigureItem(name, f"Region of attraction over {kx} x {ky}", fig,
+                      _caption(f"Outcome class of each rollout over the initial-condition axes {kx} (x) and "
+                               f"{ky} (y); colours name the classes.", notes))  # fmt: skip
 
 
 def roa_samples_map(ds, roa: list[dict]) -> FigureItem:
@@ -629,7 +712,9 @@ def roa_samples_map(ds, roa: list[dict]) -> FigureItem:
     m = run_metrics(ds)
     all_codes, any_inside, any_level = [], False, False
     if len(keys) > 2:
-        notes.append(f"drawn over the first two sampled keys {keys[0]}, {keys[1]} of {len(keys)}")
+        notes.append(
+            f"drawn over the first two sampled keys {key_of(ds, keys[0])}, {key_of(ds, keys[1])} of {len(keys)}"
+        )
     for ax, (sel, label) in zip(axes, panels, strict=True):
         sub = m.isel(sel)
         codes = np.asarray(sub["outcome"].values).astype(int).ravel()
@@ -698,33 +783,126 @@ def _rate_norm(values):
     return Normalize(lo, hi), "viridis"
 
 
-def rate_map(ds, xdim: str, ydim: str, k_max: float, baselines: dict) -> FigureItem:
-    """Heatmap of the slower subsystem's convergence rate over two grid axes, boundaries drawn."""
+# Why a cell has no rate, in the order checked (codes of the grey overlay drawn where the rate is NaN).
+NO_RATE_REASONS = (
+    ("started on the path", "#e8e8e8"),  # zero initial error: nothing to converge
+    ("reached the floor before the tail", "#c8c8c8"),  # the error fell below the fit's floor before tail_start
+    ("no rate fitted", "#ffffff"),  # fewer than 3 finite samples above the floor for any other reason
+)
+
+
+def _summary_cfg(ds) -> dict:
+    try:
+        cfg = json.loads(ds.attrs.get("summary_config", "{}"))
+    except (TypeError, ValueError):
+        cfg = {}
+    return dict(dict(tol=1e-3, tail_start=0.5, log_floor=1e-12), **(cfg if isinstance(cfg, dict) else {}))
+
+
+def no_rate_reason(ds, subsystem: str | None = None):
+    """Per rollout (dims: :func:`run_dims`): why its ``subsystem`` rate is NaN, as a code into
+    NO_RATE_REASONS (-1: it has a rate). None: the slower subsystem's (a rollout lacks it only when both lack
+    theirs; the reason is the platform's when both agree, else "no rate fitted")."""
+    floor = float(_summary_cfg(ds)["log_floor"])
+    if subsystem is None:
+        a, b = (no_rate_reason(ds, s) for s in SUBSYSTEM_NAMES)
+        both = (a >= 0) & (b >= 0)
+        return np.where(both, np.where(a == b, a, 2), -1)
+    j = SUBSYSTEM_NAMES.index(subsystem)
+    rate = np.asarray(ds["rate"].isel(subsystem=j).transpose(*run_dims(ds)).values, float)
+    e0 = np.asarray(ds["initial_error"].isel(subsystem=j).transpose(*run_dims(ds)).values, float)
+    e1 = np.asarray(ds["final_error"].isel(subsystem=j).transpose(*run_dims(ds)).values, float)
+    code = np.where(e0 <= floor, 0, np.where(e1 <= floor, 1, 2))
+    return np.where(np.isnan(rate), code, -1)
+
+
+def _cell_reason(codes: np.ndarray, axes: tuple) -> np.ndarray:
+    """One code per cell over ``axes``: -1 if any run has a rate, the common reason if all agree, else 2."""
+    if not axes:
+        return codes
+    lo, hi = codes.min(axis=axes), codes.max(axis=axes)
+    return np.where(hi < 0, -1, np.where(lo < 0, -1, np.where(lo == hi, lo, 2)))
+
+
+def uniform_value(values, rel_tol: float = RATE_REL_TOL):
+    """(median, spread) when the finite ``values`` spread (max - min) by at most ``rel_tol`` x |median|; else
+    None. A map of such values is noise around one number: it is said in words, not in colours."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return None
+    med, spread = float(np.median(v)), float(v.max() - v.min())
+    return (med, spread) if spread <= rel_tol * abs(med) else None
+
+
+def uniform_text(uniform, else_: bool = False) -> str:
+    """ "0.1127 1/s everywhere (spread < 1e-05)" for :func:`uniform_value`'s (median, spread)."""
+    med, spread = uniform
+    bound = "no spread" if spread == 0 else f"spread < {10 ** math.ceil(math.log10(spread)):.0e}"
+    return f"{fmt(med)} 1/s everywhere{' else' if else_ else ''} ({bound})"
+
+
+def rate_map(ds, xdim: str, ydim: str, k_max: float, baselines: dict, subsystem: str | None = None) -> FigureItem:
+    """Heatmap of a convergence rate over two grid axes, boundaries drawn: ``subsystem`` "platform" or "arm"
+    (each its own; a sweep over a platform gain must not show the slower arm's flat rate), None: the slower.
+
+    Cells without a rate say why (grey: started on the path, or the error reached the fit's floor before the
+    tail); a map whose values differ by less than RATE_REL_TOL of their value is written as one number."""
     import matplotlib as mpl
+    from matplotlib.ticker import ScalarFormatter
 
     m = run_metrics(ds)
+    var = "rate" if subsystem is None else f"rate_{subsystem}"
+    what = "the slower subsystem (min over platform, arm)" if subsystem is None else f"the {subsystem}"
     panels, notes = facet_layout(ds, (xdim, ydim))
     fig, axes = new_figure(len(panels))
     xlog, ylog = use_log(ds, xdim), use_log(ds, ydim)
     xv, yv = np.asarray(ds[xdim].values, float), np.asarray(ds[ydim].values, float)
     xe, ye = _edges(xv, xlog), _edges(yv, ylog)
-    cells, marks = [], []
+    reasons_all = no_rate_reason(ds, subsystem)
+    dims = run_dims(ds)
+    cells, marks, reasons = [], [], []
     for sel, _ in panels:
         sub = m.isel(sel)
-        extra = [d for d in sub["rate"].dims if d not in (xdim, ydim)]
-        rate = sub["rate"].median(extra, skipna=True) if extra else sub["rate"]
+        extra = [d for d in sub[var].dims if d not in (xdim, ydim)]
+        rate = sub[var].median(extra, skipna=True) if extra else sub[var]
         conv = sub["converged"].all(extra) if extra else sub["converged"]
         cells.append(np.asarray(rate.transpose(ydim, xdim).values, float))
         marks.append(~np.asarray(conv.transpose(ydim, xdim).values, bool))
-    norm, cmap_name = _rate_norm(np.concatenate([c.ravel() for c in cells]))
+        codes = reasons_all[tuple(sel.get(d, slice(None)) for d in dims)]  # isel of the panel, dims kept in order
+        kept = [d for d in dims if d not in sel]
+        codes = np.moveaxis(codes, [kept.index(ydim), kept.index(xdim)], [0, 1])
+        reasons.append(_cell_reason(codes, tuple(range(2, codes.ndim))))
+    flat = np.concatenate([c.ravel() for c in cells])
+    uniform = uniform_value(flat)
+    norm, cmap_name = _rate_norm(flat)
+    if uniform is not None:
+        norm = None
     cmap = mpl.colormaps[cmap_name].with_extremes(bad="white")
+    grey = ListedColormap([c for _, c in NO_RATE_REASONS])
+    gnorm = BoundaryNorm(np.arange(-0.5, len(NO_RATE_REASONS) + 0.5), grey.N)
     bx, bnote = axis_boundaries(ds, xdim, k_max, baselines)
     by, bnote2 = axis_boundaries(ds, ydim, k_max, baselines)
     notes += bnote + bnote2
     outside, legend = [], {}
     mesh = None
-    for ax, (_, label), c, mk in zip(axes, panels, cells, marks, strict=True):
-        mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(c), cmap=cmap, norm=norm, edgecolors="0.85", linewidth=0.3)
+    used_reasons = set()
+    for ax, (_, label), c, mk, rs in zip(axes, panels, cells, marks, reasons, strict=True):
+        if uniform is None and norm is not None:
+            mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(c), cmap=cmap, norm=norm, edgecolors="0.85",
+                                 linewidth=0.3)  # fmt: skip
+        elif uniform is not None:
+            ax.pcolormesh(xe, ye, np.ma.masked_invalid(np.zeros_like(c)), cmap=ListedColormap(["#cfe8cf"]),
+                          edgecolors="0.85", linewidth=0.3)  # fmt: skip
+            ax.set_title(uniform_text(uniform, else_=bool((rs >= 0).any())), fontsize=10)
+        if (rs >= 0).any():
+            ax.pcolormesh(xe, ye, np.ma.masked_less(rs, 0), cmap=grey, norm=gnorm, edgecolors="0.85", linewidth=0.3)
+            used_reasons |= set(np.unique(rs[rs >= 0]).tolist())
+        if (rs >= 0).all():
+            only = sorted(set(rs.ravel().tolist()))
+            ax.text(0.5, 0.5, "no rate in any cell:\n" + "\n".join(NO_RATE_REASONS[k][0] for k in only),
+                    transform=ax.transAxes, ha="center", va="center", fontsize=11,
+                    bbox=dict(facecolor="white", alpha=0.85, edgecolor="0.6"))  # fmt: skip
         if xlog:
             ax.set_xscale("log")
         if ylog:
@@ -738,47 +916,81 @@ def rate_map(ds, xdim: str, ydim: str, k_max: float, baselines: dict) -> FigureI
         if mk.any():
             ax.scatter(X[mk], Y[mk], marker="x", s=40, c="k", lw=1.2)
             handles.append(Line2D([], [], marker="x", ls="", color="k", label="not all runs converged"))
-        if c.size <= ANNOTATE_CELLS and norm is not None:
+        if c.size <= ANNOTATE_CELLS:
             for (iy, ix), val in np.ndenumerate(c):
-                if math.isfinite(val):
+                if math.isfinite(val) and norm is not None and uniform is None:
                     r, g, b, _ = cmap(norm(val))
                     ink = "white" if 0.299 * r + 0.587 * g + 0.114 * b < 0.5 else "0.1"
                     ax.annotate(fmt(val, 2), (xv[ix], yv[iy]), xytext=(0, 9), textcoords="offset points",
                                 ha="center", va="center", fontsize=7, color=ink)  # fmt: skip
-        h1, o1 = _draw_boundaries(ax, bx, vertical=True, lim=(xe[0], xe[-1]))
-        h2, o2 = _draw_boundaries(ax, by, vertical=False, lim=(ye[0], ye[-1]), style0=len(bx))
+                elif rs[iy, ix] in (0, 1) and not (rs >= 0).all():
+                    ax.annotate(("on path", "floor")[rs[iy, ix]], (xv[ix], yv[iy]), xytext=(0, 9), fontsize=7,
+                                textcoords="offset points", ha="center", va="center", color="0.2")  # fmt: skip
+        h1, o1 = _draw_boundaries(ax, bx, vertical=True, lim=(xv.min(), xv.max()))
+        h2, o2 = _draw_boundaries(ax, by, vertical=False, lim=(yv.min(), yv.max()), style0=len(bx))
         outside += o1 + o2
         handles += h1 + h2
         ax.set_xlabel(axis_label(ds, xdim))
         ax.set_ylabel(axis_label(ds, ydim))
         if label:
-            ax.set_title(label, fontsize=10)
+            ax.set_title(f"{label}\n{ax.get_title()}" if ax.get_title() else label, fontsize=10)
         for h in handles:
             legend.setdefault(h.get_label(), h)
+    cfg = _summary_cfg(ds)
+    for k in sorted(used_reasons):
+        text = NO_RATE_REASONS[k][0]
+        if k == 1:
+            tail = fmt(cfg["tail_start"] * float(ds.attrs.get("t_final", 1.0)))
+            text += f" (error <= {fmt(cfg['log_floor'])} before the fit's tail from t = {tail} s)"
+        legend.setdefault(text, Patch(facecolor=NO_RATE_REASONS[k][1], edgecolor="0.5", lw=0.5, label=text))
     if legend:
-        fig.legend(handles=list(legend.values()), loc="outside lower center", fontsize=8, ncols=min(len(legend), 2))
+        wide = max(len(k) for k in legend) > 40  # two long entries side by side run off the figure
+        fig.legend(handles=list(legend.values()), loc="outside lower center", fontsize=8,
+                   ncols=1 if wide else min(len(legend), 2))  # fmt: skip
     if mesh is not None and norm is not None:
-        fig.colorbar(mesh, ax=axes, label="convergence rate, slower subsystem [1/s]", shrink=0.9)
+        cb = fig.colorbar(mesh, ax=axes, label=f"convergence rate, {subsystem or 'slower subsystem'} [1/s]", shrink=0.9)
+        fmtr = ScalarFormatter(useOffset=False)  # an offset label ("1e-6+1.127e-1") hides what the colours mean
+        cb.ax.yaxis.set_major_formatter(fmtr)
     notes += _outside_note(dict.fromkeys(outside))
+    if uniform is not None:
+        notes.insert(0, f"{uniform_text(uniform)} in every cell with a rate: the spread {fmt(uniform[1], 2)} is below "
+                        f"{RATE_REL_TOL:g} of the value (rounding of the fit, not structure), so no colour scale "
+                        "is drawn")  # fmt: skip
     reduce_note = ""
     if SAMPLE in ds.dims:
         reduce_note = f" Each cell is the median over its {ds.sizes[SAMPLE]} samples."
-    fig.suptitle(_title(ds, "Convergence rate of the slower subsystem (min over platform, arm)"), fontsize=11)
-    text = (f"Exponential convergence rate (1/s) of the slower subsystem over {xdim} (x) and {ydim} (y);"
-            f" blank: no rate could be fitted; x: not every run of the cell converged; black lines: the theoretical"
+    kx, ky = key_of(ds, xdim), key_of(ds, ydim)
+    fig.suptitle(_title(ds, f"Convergence rate of {what}"), fontsize=11)
+    text = (f"Exponential convergence rate (1/s) of {what} over {kx} (x) and {ky} (y); grey cells say why a cell "
+            f"has no rate; x: not every run of the cell converged; black lines: the theoretical"
             f" sufficient-condition boundaries where an axis is one of those gains.{reduce_note}")  # fmt: skip
-    return FigureItem("rate_map.png", f"Convergence rate over {xdim} x {ydim}", fig, _caption(text, notes))
+    name = "rate_map.png" if subsystem is None else f"rate_map_{subsystem}.png"
+    title = f"Convergence rate{'' if subsystem is None else ' of the ' + subsystem} over {kx} x {ky}"
+    return FigureItem(name, title, fig, _caption(text, notes))
 
 
 LINE_PANELS = (
-    ("rate", "convergence rate, slower subsystem [1/s]"),
-    ("settling", "settling time, both subsystems [s]"),
+    ("rate", "convergence rate [1/s]"),
+    ("settling", "settling time [s]"),
     ("torque", "peak input max |tau| [N m]"),
 )
 
 
+def _band(v, has_rows=None):
+    """Median and 10-90 % quantiles along axis 1, NaN where a row has no finite value."""
+    fin = np.isfinite(v)
+    has = fin.any(axis=1)
+    med = np.full(v.shape[0], np.nan)
+    q10, q90 = med.copy(), med.copy()
+    if has.any():
+        med[has] = np.nanmedian(v[has], axis=1)
+        q10[has], q90[has] = np.nanquantile(v[has], [0.1, 0.9], axis=1)
+    return med, q10, q90, has
+
+
 def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
-    """Median and 10-90 % band over all other dims against one grid axis; converged fraction below."""
+    """Median and 10-90 % band over all other dims against one grid axis, the platform and the arm apart;
+    converged fraction below."""
     m = run_metrics(ds)
     x = np.asarray(ds[dim].values, float)
     log = use_log(ds, dim)
@@ -793,29 +1005,45 @@ def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
     if unresolved.any():
         notes.append(f"the metric panels leave out the {int(unresolved.sum())} numerically unresolved runs "
                      "(their numbers are not a solution)")  # fmt: skip
+    kinematic = str(ds.attrs.get("mode")) == "kinematic"
+    split = "rate_platform" in m
+    reasons = {s_: no_rate_reason(ds, s_) for s_ in SUBSYSTEM_NAMES} if split else {}
     for ax, (key, ylabel) in zip(axes[:3], LINE_PANELS, strict=True):
-        v = np.asarray(m[key].transpose(dim, *rest).values, float).reshape(len(x), -1)
-        v = np.where(unresolved, np.nan, v)
-        fin = np.isfinite(v)
-        has = fin.any(axis=1)
-        med = np.full(len(x), np.nan)
-        q10, q90 = med.copy(), med.copy()
-        if has.any():
-            med[has] = np.nanmedian(v[has], axis=1)
-            q10[has], q90[has] = np.nanquantile(v[has], [0.1, 0.9], axis=1)
-        if key == "torque" and str(ds.attrs.get("mode")) == "kinematic":
-            ax.text(0.5, 0.5, "kinematic mode: no torques computed", transform=ax.transAxes, ha="center",
-                    va="center", color="0.4")  # fmt: skip
-        elif not has.any():
-            ax.text(0.5, 0.5, "no finite values", transform=ax.transAxes, ha="center", va="center", color="0.4")
-        else:
+        series = [(key, None, "C0")]
+        if split and key in ("rate", "settling"):
+            series = [(f"{key}_{s_}", s_, f"C{j}") for j, s_ in enumerate(SUBSYSTEM_NAMES)]
+        drawn = False
+        for var, sub_name, color in series:
+            v = np.asarray(m[var].transpose(dim, *rest).values, float).reshape(len(x), -1)
+            v = np.where(unresolved, np.nan, v)
+            med, q10, q90, has = _band(v)
+            if key == "torque" and kinematic:
+                break
+            if not has.any():
+                if sub_name is not None and key == "rate":
+                    r = np.moveaxis(reasons[sub_name], run_dims(ds).index(dim), 0).reshape(len(x), -1)
+                    why = sorted({NO_RATE_REASONS[k][0] for k in np.unique(r[r >= 0]).tolist()})
+                    notes.append(f"no {sub_name} rate in any run: {', '.join(why) or 'no rate fitted'}")
+                continue
+            lab = "" if sub_name is None else f"{sub_name} "
             if n_per > 1:
-                ax.fill_between(x, q10, q90, color="C0", alpha=0.25, lw=0, label="10-90 % of runs")
-            ax.plot(x, med, "o-", color="C0", lw=1.6, ms=4, label="median" if n_per > 1 else "value")
+                ax.fill_between(x, q10, q90, color=color, alpha=0.2, lw=0, label=f"{lab}10-90 % of runs")
+            ax.plot(x, med, "o-", color=color, lw=1.6, ms=4, label=f"{lab}median" if n_per > 1 else f"{lab}value")
+            drawn = True
+            if key == "torque":
+                pos = v[np.isfinite(v)]
+                if pos.size and np.all(pos > 0) and pos.max() / pos.min() >= 1e3:
+                    ax.set_yscale("log")
+        if key == "torque" and kinematic:
+            ax.text(0.5, 0.5, "peak input: n/a\n(kinematic mode: no torques computed)", transform=ax.transAxes,
+                    ha="center", va="center", color="0.4")  # fmt: skip
+            ax.set_axis_off()
+            continue
+        elif not drawn:
+            ax.text(0.5, 0.5, "no finite values", transform=ax.transAxes, ha="center", va="center", color="0.4")
+        elif len(series) > 1:
+            ax.legend(fontsize=7, loc="best")
         ax.set_ylabel(ylabel, fontsize=9)
-        pos = v[fin]
-        if key == "torque" and pos.size and np.all(pos > 0) and pos.max() / pos.min() >= 1e3:
-            ax.set_yscale("log")
         _finish_line_axis(ax, ds, dim, log)
         h, o = _draw_boundaries(ax, bounds, vertical=True, lim=lim)
         outside += o
@@ -827,20 +1055,21 @@ def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
     ax.set_ylabel("converged fraction [-]", fontsize=9)
     _finish_line_axis(ax, ds, dim, log)
     h, o = _draw_boundaries(ax, bounds, vertical=True, lim=lim)
-    handles, labels = axes[0].get_legend_handles_labels()
-    handles += [hh for hh in h if hh.get_label() not in labels]
+    handles = list(h)
     if handles:
         fig.legend(handles=handles, loc="outside lower center", fontsize=8, ncols=min(len(handles), 3))
     notes += _outside_note(dict.fromkeys(outside + o))
-    over = f"median and 10-90 % band over the {n_per} runs per value ({', '.join(rest)})"
+    rest_keys = [key_of(ds, d) for d in rest]
+    over = f"median and 10-90 % band over the {n_per} runs per value ({', '.join(rest_keys)})"
     if not rest:
         over = "one run per value"
-    fig.suptitle(_title(ds, f"Metrics against {dim}"), fontsize=11)
+    k = key_of(ds, dim)
+    fig.suptitle(_title(ds, f"Metrics against {k}"), fontsize=11)
     text = (
-        f"Convergence rate of the slower subsystem, settling time, peak input and converged fraction against "
-        f"{dim}: {over}; all runs, converged or not; dashed black: theoretical boundary where it applies."
+        f"Convergence rate and settling time of the platform and of the arm, peak input and converged fraction "
+        f"against {k}: {over}; all runs, converged or not; dashed black: theoretical boundary where it applies."
     )
-    return FigureItem(f"line_{safe_name(dim)}.png", f"Metrics against {dim}", fig, _caption(text, notes))
+    return FigureItem(f"line_{safe_name(dim)}.png", f"Metrics against {k}", fig, _caption(text, notes))
 
 
 def _finish_line_axis(ax, ds, dim, log):
@@ -878,5 +1107,5 @@ def pareto_plot(ds, coords: dict, values: dict, front: np.ndarray, unit_text: st
 __all__ = [
     "FigureItem", "pareto_front", "wilson_interval", "lyapunov_level", "outcome_fractions", "roa_rows", "best_rows",
     "boundaries", "run_metrics", "unit_metrics", "flatten", "kmax", "outcome_bars", "roa_grid_map", "roa_samples_map",
-    "rate_map", "line_plot", "pareto_plot",
+    "rate_map", "line_plot", "pareto_plot", "representative_runs", "key_of", "uniform_value", "no_rate_reason",
 ]  # fmt: skip

@@ -9,7 +9,7 @@ and writes into ``DIR/report/``:
   its Wilson interval and the certified Lyapunov level c* with samples; a
   convergence-rate heatmap over two gain axes (else over the first two grid
   axes); a line plot per grid axis; the Pareto front of rate against peak
-  input), the rest is said in a "Skipped" list;
+  input; a few representative rollouts, see below), the rest is said in a "Skipped" list;
 - ``report.md``: an index of the figures, the figures as image links, the
   tables (outcome fractions, ROA estimates, Pareto front, best gains, the
   sweep file verbatim) and a provenance footer;
@@ -18,6 +18,14 @@ and writes into ``DIR/report/``:
 
 The document is built once as a list of blocks and written twice, so the two
 files always list the same figures.
+
+Representative rollouts (best, worst, one on each side of an empirical
+boundary: :func:`jaxmm.report.maps.representative_runs`) are picked from the
+Dataset alone, and the report gives the ``jaxmm inspect DIR --at ...`` command
+that re-runs each. Re-running them is the CLI's job (``jaxmm sweep`` and
+``jaxmm report`` do it, into ``DIR/report/rollouts/<name>/``, unless
+``--no-rollouts``); when it passes their figures in (``rollouts``), the report
+embeds each one's error figure next to its command.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import html
 import io
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +91,7 @@ def _unit_text(ds) -> str:
 
 def _overview(ds) -> Table:
     cfg = _json(ds.attrs.get("summary_config"))
-    dims = ", ".join(f"{d} ({ds.sizes[d]}, {M.axis_scale(ds, d) if d != M.SAMPLE else 'Monte-Carlo'})"
+    dims = ", ".join(f"{M.key_of(ds, d)} ({ds.sizes[d]}, {M.axis_scale(ds, d) if d != M.SAMPLE else 'Monte-Carlo'})"
                      for d in M.run_dims(ds))  # fmt: skip
     rows = [
         ["system", str(ds.attrs.get("system", "?"))],
@@ -92,12 +101,12 @@ def _overview(ds) -> Table:
     ]
     keys = M.sampled_keys(ds)
     if keys:
-        rows.append(["sampled keys", ", ".join(keys)])
+        rows.append(["sampled keys", ", ".join(M.key_of(ds, k) for k in keys)])
     rows += [
         ["horizon t_final", f"{M.fmt(ds.attrs.get('t_final', math.nan))} s"],
         ["convergence tolerance", M.fmt(cfg.get("tol", math.nan)) if cfg else "?"],
     ]
-    return Table(["item", "value"], rows, "What was swept.")
+    return Table(["item", "value"], rows)
 
 
 def _json(text) -> dict:
@@ -108,8 +117,13 @@ def _json(text) -> dict:
         return {}
 
 
-def build(ds) -> Report:
-    """The report document of a sweep Dataset (figures drawn, nothing written)."""
+def build(ds, rollouts: list | None = None, sweep_dir: str = "DIR") -> Report:
+    """The report document of a sweep Dataset (figures drawn, nothing written).
+
+    ``rollouts``: what the CLI re-ran of :func:`jaxmm.report.maps.representative_runs` (dicts with ``name``,
+    ``png`` (bytes of its error figure), ``path`` (relative to the report directory) and ``summary`` (one
+    line)); None: the picks are listed with the commands that re-run them. ``sweep_dir``: the directory
+    the commands name."""
     system = str(ds.attrs.get("system", ""))
     grid = M.grid_dims(ds)
     if grid:
@@ -142,13 +156,14 @@ def build(ds) -> Report:
         [[r["name"], str(r["count"]), M.fmt(r["fraction"])] for r in rows] + [["total", str(n_all), M.fmt(1.0)]],
         "Fraction of rollouts per outcome class.")))  # fmt: skip
 
-    # Region of attraction
-    blocks.append(Block("h2", "Region of attraction"))
-    ic = [d for d in grid if M.is_initial(d)]
+    # Region of attraction (a heading only where there is something under it)
+    ic = [d for d in grid if M.is_initial(M.key_of(ds, d))]
+    if len(ic) >= 2 or has_mc:
+        blocks.append(Block("h2", "Region of attraction"))
     if len(ic) >= 2:
         add_fig(M.roa_grid_map(ds, ic[0], ic[1]))
     else:
-        found = f" (found {', '.join(ic)})" if ic else ""
+        found = f" (found {', '.join(M.key_of(ds, d) for d in ic)})" if ic else ""
         skipped.append(f"ROA grid map: needs two initial-condition grid axes (x0.*, init.*){found}")
     if has_mc:
         roa, notes = M.roa_rows(ds)
@@ -179,14 +194,15 @@ def build(ds) -> Report:
     # Convergence-rate map
     blocks.append(Block("h2", "Convergence rate"))
     n_before = len(figures)
-    gains = [d for d in grid if M.is_gain(d)]
-    if len(gains) >= 2:
-        add_fig(M.rate_map(ds, gains[0], gains[1], k_max, baselines))
-    elif len(grid) >= 2:
-        add_fig(M.rate_map(ds, grid[0], grid[1], k_max, baselines))
-        skipped.append(f"rate map over two gain axes: the sweep has {len(gains)} gain axes; "
-                       f"the rate map is drawn over {grid[0]} x {grid[1]} instead")  # fmt: skip
-    else:
+    gains = [d for d in grid if M.is_gain(M.key_of(ds, d))]
+    pair = (gains[0], gains[1]) if len(gains) >= 2 else (grid[0], grid[1]) if len(grid) >= 2 else None
+    if pair is not None:  # the platform and the arm apart: the slower one's rate alone hides the other's
+        for sub in M.SUBSYSTEM_NAMES:
+            add_fig(M.rate_map(ds, *pair, k_max, baselines, subsystem=sub))
+    if pair is not None and len(gains) < 2:
+        skipped.append(f"rate map over two gain axes: the sweep has {len(gains)} gain axes; the rate maps are "
+                       f"drawn over {M.key_of(ds, grid[0])} x {M.key_of(ds, grid[1])} instead")  # fmt: skip
+    elif pair is None:
         skipped.append(f"rate heatmap: needs two grid axes (the sweep has {len(grid)})")
     if grid:
         for d in grid[:MAX_LINE_PLOTS]:
@@ -237,12 +253,15 @@ def build(ds) -> Report:
         if b["index"] is None:
             trows.append([b["metric"], "none converged"] + [""] * (len(ckeys) + 3))
             continue
+        torque = "n/a" if kinematic else M.fmt(b["values"]["torque"])  # kinematic mode computes no torques
         trows.append([b["metric"], f"{M.fmt(b['value'])} {b['unit']}"] + [M.fmt(b["coords"][k]) for k in ckeys]
-                     + [M.fmt(b["values"][k]) for k in ("rate", "settling", "torque")])  # fmt: skip
+                     + [M.fmt(b["values"][k]) for k in ("rate", "settling")] + [torque])  # fmt: skip
     blocks.append(Block("table", Table(header, trows,
                                        f"Best converged unit (one unit: a {unit_text}) per metric; the rate is the "
                                        "slower subsystem's, the settling time the later one's, the peak input the "
                                        "largest over the inputs.")))  # fmt: skip
+
+    _representative(ds, blocks, add_fig, rollouts, sweep_dir)
 
     blocks.append(Block("h2", "Lyapunov function along the rollouts"))
     lyap = lyapunov_increases(ds)
@@ -265,6 +284,37 @@ def build(ds) -> Report:
 
 
 MAX_LYAPUNOV_ROWS = 25
+
+
+def inspect_command(sweep_dir: str, at: dict) -> str:
+    """The command that re-runs one rollout of the sweep in ``sweep_dir`` (``at``: {key: value})."""
+    args = " ".join(f"--at {k}={v!r}" if isinstance(v, float) else f"--at {k}={v}" for k, v in at.items())
+    return f"jaxmm inspect {sweep_dir} {args} --out OUT"
+
+
+def _representative(ds, blocks, add_fig, rollouts, sweep_dir):
+    """The "Representative rollouts" section: the rollouts the CLI re-ran (their error figures), or the picks
+    and the commands that re-run them."""
+    picks = M.representative_runs(ds)
+    if not picks:
+        return
+    blocks.append(Block("h2", "Representative rollouts"))
+    done = {r["name"]: r for r in (rollouts or [])}
+    text = ("A few rollouts re-run one by one from the sweep's coordinates (the best, the worst, one on each side "
+            "of an empirical boundary). ")  # fmt: skip
+    text += ("Each is re-run in full by the command under it (trajectory, every figure and run.json, as "
+             "`jaxmm simulate` writes them); the error figure of each is shown."
+             if done else "They were not re-run for this report; the command under each does it.")  # fmt: skip
+    blocks.append(Block("p", text))
+    for p in picks:
+        cmd = inspect_command(sweep_dir, p["at"])
+        r = done.get(p["name"])
+        if r is not None:
+            why = p["why"][:1].upper() + p["why"][1:]
+            cap = f"{why}. Re-run: {r.get('summary', '')}. Command: {cmd}. All its files: {r['dir']}/."
+            add_fig(M.FigureItem(r["path"], f"Rollout: {p['title']}", None, cap, png=r["png"]))
+        else:
+            blocks.append(Block("p", f"{p['title']}: {p['why']}. Re-run it with: {cmd}"))
 
 
 def _condition_words(ds, bits: int) -> list[str]:
@@ -322,7 +372,9 @@ def _md_cell(text) -> str:
 
 
 def _md_text(text) -> str:
-    return str(text).replace("<", "&lt;").replace(">", "&gt;")
+    """Plain text in Markdown: only a "<" that could open an HTML tag is escaped (a "K2 > Kmax^2/2" stays as
+    written, rather than the "&gt;" a reader of the raw file would see)."""
+    return re.sub(r"<(?=[A-Za-z/!?])", "&lt;", str(text))
 
 
 def _fence(text: str) -> str:
@@ -424,18 +476,22 @@ def to_html(rep: Report, png: dict) -> str:
     return "\n".join(out)
 
 
-def render_report(ds, out_dir) -> dict:
+def render_report(ds, out_dir, rollouts: list | None = None) -> dict:
     """Write the report of a sweep's results (the Dataset of :func:`jaxmm.studies.sweep.store.open_results`)
-    into ``out_dir/report/``.
+    into ``out_dir/report/``; ``rollouts``: see :func:`build` (their figures are already on disk).
 
     Returns ``dict(report_dir, html, markdown, figures=[dict(name, title, path)], skipped=[str])``.
     """
     rep_dir = Path(out_dir) / REPORT_DIR
     rep_dir.mkdir(parents=True, exist_ok=True)
-    rep = build(ds)
+    rep = build(ds, rollouts, str(out_dir))
     png = {}
     figures = []
     for item in rep.figures:
+        if item.fig is None:  # a rollout's figure, written by whoever re-ran it
+            png[item.name] = item.png
+            figures.append(dict(name=item.name, title=item.title, path=str(rep_dir / item.name)))
+            continue
         data = _png_bytes(item.fig)
         png[item.name] = data
         path = write_atomic(rep_dir / item.name, lambda f, data=data: f.write(data))
@@ -445,4 +501,4 @@ def render_report(ds, out_dir) -> dict:
     return dict(report_dir=str(rep_dir), html=str(page), markdown=str(md), figures=figures, skipped=list(rep.skipped))
 
 
-__all__ = ["render_report", "build", "to_markdown", "to_html", "figure_anchor"]
+__all__ = ["render_report", "build", "to_markdown", "to_html", "figure_anchor", "inspect_command"]

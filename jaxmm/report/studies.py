@@ -28,35 +28,64 @@ def _save(fig: Figure, path) -> Path:
 
 
 # --- condition studies ------------------------------------------------------------------------------
+SYSTEM_WORDS = {"nhh": "(nh,h) RTR arm", "nhnh": "(nh,nh) 3-pendulum"}
+
+
 def plot_condition_study(r, path) -> Path:
-    """Fraction converged and median rate against the gain (log x), with the bound and the boundary band."""
-    c = r.condition_info
-    fig = _figure(figsize=(6.4, 4.0), layout="constrained")
+    """Fraction converged against the gain (log x) at every gain the search evaluated (filled: passed), the
+    bracket, the theoretical bound(s), the gains too slow for the horizon, and the governed subsystem's
+    median rate next to its theoretical rate."""
+    c, b = r.condition_info, r.bracket
+    ev = sorted(r.evaluations, key=lambda e: e.gain)
+    g = np.array([e.gain for e in ev])
+    frac = np.array([e.fraction for e in ev])
+    ok = np.array([e.passed for e in ev])
+    fig = _figure(figsize=(7.6, 4.8), layout="constrained")
     ax = fig.add_subplot()
-    ax.semilogx(r.gains, r.fraction_converged, "o-", color="C0", label="fraction converged")
-    ax.set_xlabel(f"{r.condition}" + (" (Lambda = value * I)" if r.condition == "Lambda" else ""))
-    ax.set_ylabel("fraction converged", color="C0")
+    ax.semilogx(g, frac, "-", color="C0", lw=1, alpha=0.6)
+    ax.semilogx(g[ok], frac[ok], "o", color="C2", ms=5, label="all starts converge (passes)")
+    ax.semilogx(g[~ok], frac[~ok], "x", color="C3", ms=6, mew=1.5, label="some start fails")
+    xs = [*g]
+    bounds = [(r.bound, "k", "--", f"theoretical bound {c.text}: {r.bound:.4g}")]
+    if c.needs_kmax:
+        bounds.append((r.bound_paper_start, "0.4", ":", f"bound, Kmax at the paper start: {r.bound_paper_start:.4g}"))
+        if r.bound_region is not None:
+            bounds.append((r.bound_region, "0.6", "-.", f"bound, Kmax over a region of poses: {r.bound_region:.4g}"))
+    lo, hi = g.min() / 1.5, g.max() * 1.5
+    for v, *_ in bounds:  # the main bound is always shown; the others where they are near the gains
+        if v is not None and math.isfinite(v) and (v == r.bound or lo / 10 <= v <= hi * 10):
+            xs.append(v)
+    lo, hi = min(xs) / 1.5, max(xs) * 1.5
+    ax.set_xlim(lo, hi)
+    for v, col, ls, lab in bounds:
+        if v is not None and math.isfinite(v) and lo <= v <= hi:
+            ax.axvline(v, color=col, ls=ls, lw=1.4, label=lab)
+    if b.failing is not None and b.passing is not None:
+        ax.axvspan(b.failing, b.passing, color="C2", alpha=0.3, label=f"bracket ({b.failing:.4g}, {b.passing:.4g}]")
+    elif b.passing is not None:
+        ax.axvspan(lo, b.passing, color="C2", alpha=0.12, label=f"no failure down to {b.passing:.3g} (search limit)")
+    slow = np.array([e.slow for e in ev])
+    if slow.any():  # a rug along the bottom: failures there may be slowness, not instability
+        ax.plot(g[slow], np.full(slow.sum(), -0.03), "^", color="0.45", ms=5, ls="",
+                label="theoretical rate too slow for the horizon")  # fmt: skip
+    ax.set_xlabel(f"{r.condition}" + (" (Lambda = value * I)" if r.condition == "Lambda" else "") + " [-]")
+    ax.set_ylabel("fraction of starts converged [-]", color="C0")
     ax.set_ylim(-0.05, 1.05)
-    if math.isfinite(r.bound):
-        ax.axvline(r.bound, color="k", ls="--", label=f"theoretical bound {r.bound:.3g}")
-    if r.bound_region is not None and math.isfinite(r.bound_region) and r.bound_region < 1e3 * max(r.gains):
-        ax.axvline(r.bound_region, color="0.5", ls=":", label=f"bound, Kmax over region {r.bound_region:.3g}")
-    b = r.boundary
-    if b.found:
-        if b.lower is not None:
-            lo, lab = b.lower, f"empirical boundary in ({b.lower:.3g}, {b.value:.3g}]"
-        else:
-            lo, lab = r.gains[0] / 1.5, f"empirical boundary <= {b.value:.3g} (every grid value converges)"
-        ax.axvspan(lo, b.value, color="C2", alpha=0.25, label=lab)
-        ax.axvline(b.value, color="C2")
+    ax.grid(True, which="major", alpha=0.3)
     ax2 = ax.twinx()
     sub = SUBSYSTEMS[c.subsystem]
-    ax2.semilogx(r.gains, r.rate_median, "s-", color="C1", label=f"median {sub} convergence rate")
-    ax2.set_ylabel("convergence rate, 1/s", color="C1")
+    rm = np.array([e.rate_median for e in ev])
+    rt = np.array([e.rate_theory for e in ev])
+    ax2.semilogx(g, rm, "s", color="C1", ms=3.5, label=f"median {sub} rate, measured")
+    ax2.semilogx(g, rt, "-", color="C1", lw=1, alpha=0.7, label=f"{sub} rate, theory ({c.rate_text.split(' (')[0]})")
+    ax2.set_ylabel(f"{sub} convergence rate [1/s]", color="C1")
+    ax2.set_xlim(lo, hi)
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
-    ax.set_title(f"{r.system}: {c.text} ({c.theorem}), {r.samples} starts, {r.t_final:g} s")
+    fig.legend(h1 + h2, l1 + l2, fontsize=7, loc="outside lower center", ncols=2)
+    ax.set_title(f"{SYSTEM_WORDS.get(r.system, r.system)}, {r.mode} mode: {c.text} ({c.theorem})\n"
+                 f"{r.samples} fixed starts near the paper start, horizon {r.t_final:.4g} s, criterion "
+                 f"{r.criterion}, {b.rounds} rounds", fontsize=9)  # fmt: skip
     return _save(fig, path)
 
 
@@ -68,39 +97,71 @@ def _f(v):
     return str(v)
 
 
+def _bracket_cell(r) -> str:
+    b = r.bracket
+    if b.failing is not None and b.passing is not None:
+        out = f"({b.failing:.4g}, {b.passing:.4g}]"
+        if not b.monotone:
+            out += ", non-monotone (a smaller gain passes too)"
+        return out + ("" if b.status != "rounds exhausted" else f", width {b.width:.3g} (rounds exhausted)")
+    if b.passing is not None:
+        return f"<= {b.passing:.4g} (no failure down to the search limit)"
+    return f"> {b.failing:.4g} (no pass up to the search limit)" if b.failing is not None else "-"
+
+
 def conditions_table(results) -> str:
     """The Markdown table of condition studies (one row per condition)."""
-    head = ("| condition | theoretical bound | empirical boundary +- uncertainty | Kmax region (at th1, th2, th3) "
-            "| Kmax along trajectories (at) | Lyapunov increases | only where violated |")  # fmt: skip
+    head = ("| condition | empirical boundary (failing, passing] | theoretical bound | margin (bound / passing) "
+            "| Lyapunov function | horizon | rounds |")  # fmt: skip
     lines = [head, "|" + "---|" * 7]
     for r in results:
-        b = r.boundary
-        emp = ("not found" + (f" ({b.note})" if b.note else "")) if not b.found else (
-            f"{b.value:.4g} +- {b.uncertainty:.3g} (in ({b.lower:.4g}, {b.value:.4g}])" if b.lower is not None
-            else f"<= {b.value:.4g} (smallest grid value)")  # fmt: skip
-        if b.found and b.lower is not None and not b.monotone:
-            emp += " non-monotone"
-        kr = (
-            "-"
-            if r.kmax_region is None
-            else f"{r.kmax_region:.4g} at ({', '.join(f'{x:.3f}' for x in r.kmax_region_at)})"
-        )
-        ka = "-" if r.kmax_along is None else f"{r.kmax_along:.4g} at {json.dumps(r.kmax_along_at, default=str)}"
-        bnd = _f(r.bound) + ("" if r.bound_region is None else f" (region: {_f(r.bound_region)})")
-        ly = ", ".join(f"{g:.3g}: {f:.2f}" for g, f in zip(r.gains, r.lyapunov_increase_fraction, strict=True))
-        lines.append(
-            f"| {r.condition_info.text} | {bnd} | {emp} | {kr} | {ka} | {ly} | {r.increases_only_where_violated} |"
-        )
+        text = r.condition_info.text
+        margin = "-" if not math.isfinite(r.margin) else (
+            (">" if r.bracket.status == "no failure down to the limit" else "") + f"{r.margin:.3g}x")  # fmt: skip
+        bnd = _f(r.bound)
+        if r.condition_info.needs_kmax:
+            bnd += f" (Kmax {_f(r.kmax_along)} along the runs; paper start {_f(r.bound_paper_start)})"
+        hz = f"{r.t_final:.4g} s" + (" (auto)" if r.horizon_auto else "") + (" **see warnings**" if r.warnings else "")
+        lines.append(f"| {text} | {_bracket_cell(r)} | {bnd} | {margin} | {r.lyapunov.statement(text)} | {hz} "
+                     f"| {r.bracket.rounds} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
+def _details(r) -> str:
+    c = r.condition_info
+    out = [f"## {c.text} ({c.theorem})", "", f"**{r.headline()}.**", "",
+           f"- Convergence criterion: {r.criterion_text}.",
+           f"- Horizon: {r.t_final:.4g} s"
+           + (f" (auto: the slowest theoretical rate over round 0 is {r.horizon_rate:.3g} 1/s at "
+              f"{r.condition} = {r.horizon_gain:.4g}: {c.rate_text})" if r.horizon_auto else " (given)") + ".",
+           f"- Lyapunov function: {r.lyapunov.statement(c.text)}.",
+           f"- Search: {r.bracket.status} after {r.bracket.rounds} rounds of "
+           f"{len(r.evaluations) // max(r.bracket.rounds, 1)} gains; limits [{r.bracket.lo_limit:.3g}, "
+           f"{r.bracket.hi_limit:.3g}], relative width asked {r.bracket.rel_width:g}; the same {r.samples} "
+           f"Monte-Carlo starts in every round (sweeps in `{r.out_dir}/round_<k>/`)."]  # fmt: skip
+    if c.needs_kmax:
+        at = json.dumps(r.kmax_along_at, default=str)
+        out.append(f"- Kmax: {_f(r.kmax_along)} along the study's runs (at {at}); {_f(r.kmax_region)} over a region "
+                   f"of poses around the paper start (bound {_f(r.bound_region)}); the paper start's gives "
+                   f"{_f(r.bound_paper_start)}.")  # fmt: skip
+    for w in r.warnings:
+        out.append(f"- **Warning**: {w}.")
+    out += ["", f"| {r.condition} | passes | converged / starts | median {SUBSYSTEMS[c.subsystem]} rate [1/s] "
+            "| theoretical rate [1/s] | runs with V increasing | round |", "|" + "---|" * 7]  # fmt: skip
+    for e in sorted(r.evaluations, key=lambda e: e.gain):
+        out.append(f"| {e.gain:.5g} | {'yes' if e.passed else 'no'} | {e.n_converged} / {e.n} | {_f(e.rate_median)} "
+                   f"| {_f(e.rate_theory)} | {e.lyapunov_increases} | {e.round} |")  # fmt: skip
+    return "\n".join(out) + "\n"
+
+
 def conditions_markdown(system: str, theorem: str, results) -> str:
-    return (f"# Empirical boundaries vs sufficient conditions ({system}, {theorem})\n\n"
-            "Converged: outcome converged, or not converged in time with the governed subsystem's error decaying "
-            "(settled below tol, or positive tail rate and final error below initial; platform for k3, K1, arm for "
-            "Lambda, K2). "
-            "Lyapunov increases: per gain value, the fraction of rollouts whose Lyapunov function increased at "
-            "some step.\n\n" + conditions_table(results))  # fmt: skip
+    head = (f"# Empirical boundaries vs sufficient conditions ({system}, {theorem})\n\n"
+            "Each gain is varied alone (the others at the paper's values) from the same Monte-Carlo starts near "
+            "the paper start; a gain passes when every start converges (criterion below each result). Margin: "
+            "the theoretical bound divided by the smallest passing gain (how conservative the sufficient "
+            "condition is there). Lyapunov function: runs in which the paper's Lyapunov function increased at "
+            "some step, and which conditions those runs violate.\n\n")  # fmt: skip
+    return head + conditions_table(results) + "\n" + "\n".join(_details(r) for r in results)
 
 
 # --- tuning -------------------------------------------------------------------------------------------

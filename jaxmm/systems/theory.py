@@ -25,13 +25,49 @@ def _half_kmax_squared(kmax: float | None = None) -> float:
     return math.nan if kmax is None or not math.isfinite(kmax) else 0.5 * kmax**2
 
 
+def slowest_root_rate(a, b):
+    """Slowest decay rate min(-Re r) over the roots r of r^2 + a r + b = 0 (elementwise; a, b arrays).
+
+    Real roots (a^2 >= 4 b): (a - sqrt(a^2 - 4 b)) / 2, computed as 2 b / (a + sqrt(a^2 - 4 b)) so that a
+    small b (a slow root next to a fast one) keeps its digits; complex roots: a / 2. Zero or negative where
+    the polynomial is not Hurwitz (b <= 0 or a <= 0).
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    disc = a * a - 4.0 * b
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        real = np.where(a + sq > 0, 2.0 * b / np.where(a + sq > 0, a + sq, 1.0), 0.5 * (a - sq))
+    return np.where(disc >= 0, real, 0.5 * a)
+
+
+def _platform_rate(gains) -> float:
+    # Samson's loop linearised about a straight path (c = 0): l'' + k3 l' + k2 v^2 l = 0 (docs/model.md)
+    return float(slowest_root_rate(_scalar(gains.k3), _scalar(gains.k2) * _scalar(gains.v) ** 2))
+
+
+def _arm_rate(gains) -> float:
+    # the ideal (nh,nh) arm loop xi_m dot = -Lambda xi_m (29): its slowest rate is Lambda's smallest eigenvalue
+    lam = np.asarray(gains.Lambda, dtype=float)
+    return float(np.linalg.eigvalsh(lam).min()) if lam.ndim == 2 else float(lam)
+
+
+def _scalar(v) -> float:
+    return float(np.asarray(v, dtype=float))
+
+
+PLATFORM_RATE_TEXT = "the slow root of Samson's linearised loop r^2 + k3 r + k2 v^2 = 0"
+ARM_RATE_TEXT = "the smallest eigenvalue of Lambda (xi_m dot = -Lambda xi_m)"
+
+
 @dataclasses.dataclass(frozen=True)
 class Condition:
     """One sufficient condition ``gain > bound(Kmax)`` (for the matrix Lambda: its smallest eigenvalue).
 
     ``key``: the gain's name; ``text``: how the paper states it; ``theorem``; ``subsystem``: the index
     into :data:`jaxmm.summaries.SUBSYSTEMS` whose convergence it governs; ``modes``: where it applies;
-    ``needs_kmax``: the bound depends on Kmax.
+    ``needs_kmax``: the bound depends on Kmax; ``rate(gains)``: the slowest theoretical decay rate (1/s)
+    of the loop the condition governs, in its ideal (kinematic) form, described by ``rate_text``; the
+    condition studies choose their horizon from it.
     """
 
     key: str
@@ -41,6 +77,8 @@ class Condition:
     modes: tuple[str, ...]
     bound: Callable[[float | None], float]
     needs_kmax: bool = False
+    rate: Callable[[object], float] = _platform_rate
+    rate_text: str = PLATFORM_RATE_TEXT
 
     def scalar(self, gains) -> float:
         """The gain's value compared with the bound (Lambda: its smallest eigenvalue)."""
@@ -69,6 +107,8 @@ CONDITIONS: dict[str, dict[str, Condition]] = {
                 subsystem=1,
                 modes=("dynamic", "kinematic"),
                 bound=_half,
+                rate=_arm_rate,
+                rate_text=ARM_RATE_TEXT,
             ),  # fmt: skip
             Condition(
                 key="K2",
@@ -78,6 +118,8 @@ CONDITIONS: dict[str, dict[str, Condition]] = {
                 modes=("dynamic",),
                 bound=_half_kmax_squared,
                 needs_kmax=True,
+                rate=_arm_rate,
+                rate_text=ARM_RATE_TEXT,
             ),  # fmt: skip
         )
     },

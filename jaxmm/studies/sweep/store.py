@@ -35,6 +35,7 @@ import numpy as np
 from ...errors import InputError
 from ...io import provenance
 from ...io import write_text_atomic as atomic_write
+from ...keys import key_units
 from ...outcomes import OUTCOMES, flag_attrs, outcome_attrs
 from ...summaries import METRICS, SUBSYSTEMS
 from ...systems import get_system
@@ -57,6 +58,23 @@ VARIABLES["dt"] = ((), False, dict(units="s", long_name="RK4 step the rollout ra
 VARIABLES["conditions_violated"] = ((), True, dict(units="1", long_name="sufficient gain conditions violated "
                                                    "(bitmask; K2 against the run's own sup ||K_l||)"))  # fmt: skip
 METRIC_DIMS = {name: v[0] for name, v in VARIABLES.items()}
+LABEL_LONG_NAMES = {"subsystem": "error subsystem (platform: ||(l, theta~)||; arm: ||xi_m|| or ||(e_p, e_s)||)",
+                    "tau": "input (the system's tau_names)", SAMPLE_DIM: "Monte-Carlo sample index"}  # fmt: skip
+
+
+def dim_name(key: str) -> str:
+    """The Dataset name of a swept override key: ``gains.K2`` -> ``gains_K2`` (a Python identifier, so that
+    ``ds.sel(gains_K2=10)`` works; the key itself is kept as the coordinate's ``key`` attribute)."""
+    return key.replace(".", "_")
+
+
+def _key_attrs(spec: SweepSpec, key: str, relative: bool = False, scale: str | None = None) -> dict:
+    """Attributes of the coordinate of a swept key: the key, units, a long name, how it was swept."""
+    unit = "1 (factor of the baseline)" if relative else key_units(key, spec.system)
+    out = dict(key=key, units=unit or "1", long_name=f"{key} ({'factor of its baseline' if relative else 'value'})")
+    if scale is not None:
+        out.update(scale=scale, relative=int(relative))
+    return out
 
 
 class SweepStore:
@@ -153,14 +171,52 @@ class SweepStore:
             fill = -1 if integer else np.nan
             data[name] = ((RUN_DIM, *trailing), np.full((n, *[sizes[d] for d in trailing]), fill, kind),
                           dict(attrs, **_flag_attrs(name, system.name)))  # fmt: skip
-        ds = xr.Dataset(data)  # label coordinates (subsystem, tau names) are added by open_results
+        ds = xr.Dataset(data, coords=self._run_coords())  # label coordinates (subsystem, tau) come from open_results
         ds.attrs.update(self.attrs(dt_used, device))
         enc = {k: {"chunks": (self.spec.chunk_size, *ds[k].shape[1:])} for k in ds.data_vars}
         ds.to_zarr(self.zarr_path, mode="w", encoding=enc, consolidated=False)
 
+    def _run_coords(self) -> dict:
+        """Per-run coordinates along "run" (the swept values of every rollout, its sample index), so that
+        the flat store read with plain ``xarray.open_zarr`` can be reshaped (see the ``comment`` attribute)."""
+        s = self.spec
+        idx = np.unravel_index(np.arange(s.n_runs), s.shape) if s.n_runs else ()
+        out = {}
+        for j, a in enumerate(s.axes):
+            out[dim_name(a.key)] = ((RUN_DIM,), np.asarray(a.values, float)[idx[j]],
+                                    _key_attrs(s, a.key, a.relative, a.scale))  # fmt: skip
+        if s.montecarlo:
+            out[SAMPLE_DIM] = (
+                (RUN_DIM,),
+                idx[-1].astype(np.int64),
+                dict(units="1", long_name=LABEL_LONG_NAMES[SAMPLE_DIM]),
+            )
+            for k, vals in s.samples().items():
+                out[dim_name(k)] = ((RUN_DIM,), np.asarray(vals, float)[idx[-1]], _key_attrs(s, k))
+        return out
+
+    def _comment(self) -> str:
+        s = self.spec
+        names = [dim_name(a.key) for a in s.axes] + ([SAMPLE_DIM] if s.montecarlo else [])
+        return (f"One rollout per entry of the 'run' dimension ({s.n_runs} runs): the C-order product of "
+                f"{' x '.join(f'{n} ({m})' for n, m in zip(names, s.shape, strict=True)) or 'nothing'}, whose "
+                f"per-run values are the coordinates of the same names. Reshape with ds.set_index(run={names})"
+                ".unstack('run'), or open DIR with jaxmm.studies.sweep.store.open_results(DIR), which does that "
+                "and adds the subsystem and tau labels (subsystem_labels, tau_labels). Every variable has units "
+                "and long_name; outcome has CF flag_values/flag_meanings, flags and conditions_violated "
+                "flag_masks/flag_meanings. Unwritten runs hold NaN (integers: -1); DIR/COMPLETE marks a finished "
+                "sweep. The sweep file is spec_toml.")  # fmt: skip
+
     def attrs(self, dt_used: float, device: str | None = None) -> dict:
         s = self.spec
+        system = get_system(s.system)
         return dict(
+            title=f"jaxmm sweep: {s.description}" if s.description else "jaxmm sweep",
+            comment=self._comment(), source=f"jaxmm ({self.rhs_kind or s.rhs} right-hand side, RK4)",
+            dims=json.dumps([dim_name(a.key) for a in s.axes] + ([SAMPLE_DIM] if s.montecarlo else [])),
+            keys=json.dumps({dim_name(a.key): a.key for a in s.axes} | {dim_name(k): k for k in s.samples()}),
+            subsystem_labels=json.dumps(list(SUBSYSTEMS)), tau_labels=json.dumps(list(system.tau_names)),
+
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
@@ -255,10 +311,14 @@ def _flag_attrs(name: str, system: str) -> dict:
 def open_results(out_dir, *, allow_incomplete: bool = False):
     """The sweep's results as an xarray Dataset with the sweep's axes as dimensions.
 
-    Grid axes are dimensions named by their keys (coordinates: the axis values,
-    factors where the axis is relative); Monte-Carlo runs form a "sample"
-    dimension with the sampled keys as coordinates along it; error metrics have
-    a "subsystem" dimension (platform, arm) and peak_tau a "tau" dimension.
+    Grid axes are dimensions named by their keys with "." replaced by "_"
+    (:func:`dim_name`: ``gains.K2`` -> ``gains_K2``, so ``ds.sel(gains_K2=10)``
+    works; the key is the coordinate's ``key`` attribute; coordinates: the axis
+    values, factors where the axis is relative); Monte-Carlo runs form a
+    "sample" dimension with the sampled keys (named the same way) as
+    coordinates along it; error metrics have a "subsystem" dimension (platform,
+    arm) and peak_tau a "tau" dimension. Every variable and coordinate has
+    ``units`` and ``long_name`` attributes.
     Raises InputError when the directory holds no sweep, is incomplete (unless
     ``allow_incomplete``), or its store cannot be read.
     """
@@ -276,19 +336,27 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
     missing = [k for k in _metric_names() if k not in flat]
     if missing or flat.sizes.get(RUN_DIM) != spec.n_runs:
         raise InputError(f"{out}: the result store is corrupt (missing {missing or 'runs'})")
-    dims, shape = spec.dims, spec.shape
+    dims, shape = tuple(dim_name(d) for d in spec.dims), spec.shape
     data = {}
     for k in flat.data_vars:
         v = flat[k]
         data[k] = ((*dims, *v.dims[1:]), v.values.reshape(*shape, *v.shape[1:]), dict(v.attrs))
-    coords = dict(spec.coords(), subsystem=list(SUBSYSTEMS), tau=list(get_system(spec.system).tau_names))
-    samples = spec.samples()
-    for key, vals in samples.items():
-        coords[key] = (SAMPLE_DIM, vals)
+        data[k][2].pop("coordinates", None)
+    label = lambda d: dict(units="1", long_name=LABEL_LONG_NAMES[d])  # noqa: E731
+    coords = {dim_name(k): v for k, v in spec.coords().items()}
+    coords.update(subsystem=("subsystem", list(SUBSYSTEMS), label("subsystem")),
+                  tau=("tau", list(get_system(spec.system).tau_names), label("tau")))  # fmt: skip
+    if spec.montecarlo:
+        coords[SAMPLE_DIM] = (SAMPLE_DIM, coords[SAMPLE_DIM], label(SAMPLE_DIM))
+    for key, vals in spec.samples().items():
+        coords[dim_name(key)] = (SAMPLE_DIM, vals, _key_attrs(spec, key))
     ds = xr.Dataset(data, coords=coords, attrs=dict(flat.attrs, complete=int(store.is_complete())))
+    ds.attrs["comment"] = (f"Runs laid out over {list(dims)}: select with keyword names (ds.sel({dims[0]}=...)); "
+                           "each coordinate's 'key' attribute is the sweep file's key. Every variable has units "
+                           "and long_name; outcome has CF flag_values/flag_meanings.") if dims else ""  # fmt: skip
     base = spec.baseline() if any(a.relative for a in spec.axes) else None
     for a in spec.axes:
-        ds[a.key].attrs.update(scale=a.scale, relative=int(a.relative), key=a.key)
+        ds[dim_name(a.key)].attrs.update(_key_attrs(spec, a.key, a.relative, a.scale))
         if a.relative:  # the value its factors multiply (the report draws boundaries in factors of it)
-            ds[a.key].attrs["baseline"] = spec._baseline_value(base, a.key)
+            ds[dim_name(a.key)].attrs["baseline"] = spec._baseline_value(base, a.key)
     return ds

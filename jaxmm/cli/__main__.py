@@ -1,0 +1,5 @@
+"""``python -m jaxmm.cli ...``: the same as the ``jaxmm`` console script."""
+
+from . import main
+
+raise SystemExit(main())
