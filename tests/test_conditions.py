@@ -209,7 +209,7 @@ def test_tiny_study_end_to_end_through_cli(tmp_path, capsys):
     assert "increases_only_where_violated" not in row
     assert "converge within t = 0.05 s" in row["criterion_text"] and "arm error" in row["criterion_text"]
     assert row["horizon"]["t_final"] == 0.05 and not row["horizon"]["auto"]
-    assert any("shorter than 3 time constants" in w and "2 1/s" in w for w in row["warnings"])
+    assert any("shorter than 3 time constants" in w and "velocity-error loop" in w for w in row["warnings"])
     assert all(e["dt"] * e["gain"] * C.STIFFNESS_PER_GAIN < 2.0 for e in ev)
     text = md.read_text()
     assert "K2 > Kmax^2/2" in text and "Convergence criterion:" in text and row["headline"] in text
@@ -330,24 +330,48 @@ def test_platform_rate_matches_the_closed_form_roots(system, k3):
     from jaxmm.systems.theory import slowest_root_rate
 
     want = _slowest_rate_by_roots(0.1, k3)  # paper k2 = 0.1, v = 1; complex roots below k3 = 0.632
-    assert C.loop_rate(system, "k3", k3) == pytest.approx(want, rel=1e-9)
-    assert C.loop_rate(system, "K1", k3) == pytest.approx(_slowest_rate_by_roots(0.1, 1.0), rel=1e-9)
+    assert C.loop_rate(system, "k3", k3, "kinematic") == pytest.approx(want, rel=1e-9)
+    assert C.loop_rate(system, "K1", k3, "kinematic") == pytest.approx(_slowest_rate_by_roots(0.1, 1.0), rel=1e-9)
     assert float(slowest_root_rate(k3, 1e-8)) == pytest.approx(_slowest_rate_by_roots(1e-8, k3), rel=1e-6)
+
+
+def test_velocity_loop_rate():
+    """At rest the (nh,h) platform's forward-speed error decays at K1 / (total mass): 1 / 13.5 kg (docs/model.md)."""
+    import dataclasses
+
+    from jaxmm import NHH, NHNH
+
+    p = NHH.Params()
+    mass = p.m_p + p.m1 + p.m2 + p.m3
+    g = NHH.paper_gains()
+    assert C.velocity_loop_rate("nhh", g, 0) == pytest.approx(g.K1 / mass, rel=1e-9)
+    assert C.velocity_loop_rate("nhh", dataclasses.replace(g, K1=7.0), 0) == pytest.approx(7.0 / mass, rel=1e-9)
+    arm = C.velocity_loop_rate("nhh", g, 1)  # the arm's, with the paper K2 = 0.01: proportional to K2
+    assert C.velocity_loop_rate("nhh", dataclasses.replace(g, K2=0.03), 1) == pytest.approx(3 * arm, rel=1e-9)
+    assert 0.006 < arm < 0.0075
+    # dynamic mode: the slower of the ideal loop and the velocity loop behind it
+    assert C.loop_rate("nhh", "K1", 0.05) == pytest.approx(0.05 / mass, rel=1e-9)
+    assert C.loop_rate("nhh", "K1", 100.0) == pytest.approx(_slowest_rate_by_roots(0.1, 1.0), rel=1e-9)
+    k2_rate = C.loop_rate("nhnh", "K2", 0.5)
+    assert k2_rate == pytest.approx(C.velocity_loop_rate("nhnh", dataclasses.replace(NHNH.paper_gains(), K2=0.5), 1))
+    assert k2_rate < 2.0 == C.loop_rate("nhnh", "K2", 0.5, "kinematic")
 
 
 def test_horizon_rule():
     gains = np.geomspace(0.05, 5.0, 7)
-    t, rate, at = C.choose_horizon("nhh", "k3", gains)
+    t, rate, at = C.choose_horizon("nhh", "k3", gains, mode="kinematic")
     want = min(_slowest_rate_by_roots(0.1, g) for g in gains)
     assert rate == pytest.approx(want) and at == 5.0 and t == pytest.approx(C.N_TIME_CONSTANTS / want)
     assert 0.0200 < rate < 0.0202  # the issue's "about 0.02 1/s at k3 = 5"
     t, rate, _ = C.choose_horizon("nhnh", "Lambda", gains)  # the arm: Lambda's smallest eigenvalue
     assert rate == 0.05 and t == pytest.approx(60.0)
-    assert C.choose_horizon("nhnh", "K2", [1.0, 10.0]) == (C.T_MIN, 2.0, 1.0)  # 1.5 s -> the floor
-    assert C.choose_horizon("nhh", "k3", [1e-4])[0] == C.T_MAX  # 60 000 s -> the cap
-    (w,) = C.horizon_warnings("nhh", "k3", gains, 10.0)  # the issue's 10 s horizon
+    assert C.choose_horizon("nhnh", "K2", [10.0, 100.0], mode="kinematic") == (C.T_MIN, 2.0, 10.0)  # 1.5 s: floor
+    assert C.choose_horizon("nhh", "k3", [1e-4], mode="kinematic")[0] == C.T_MAX  # 60 000 s -> the cap
+    (w,) = C.horizon_warnings("nhh", "k3", gains, 10.0, mode="kinematic")  # the issue's 10 s horizon
     assert "0.0201 1/s at k3 = 5" in w and "time constant 49.8 s" in w and "7 of 7" in w
-    assert C.horizon_warnings("nhh", "k3", gains, 150.0) == []
+    assert C.horizon_warnings("nhh", "k3", gains, 150.0, mode="kinematic") == []
+    # dynamic (nh,h) at the paper K2 = 0.01: the platform's velocity loop (K1 = 1) at 0.074 1/s bounds k3 <= 2
+    assert C.loop_rate("nhh", "k3", 1.0) == pytest.approx(1 / 13.5, rel=1e-9)
 
 
 def test_cli_defaults_mirror_the_study():
@@ -379,3 +403,22 @@ def test_lyapunov_count_from_stores():
     assert (got.runs, got.with_increase, got.violating, got.other_only, got.satisfying, got.violating_runs) == (
         6, 3, 2, 0, 1, 3)  # fmt: skip
     assert got.by_condition["K2 > Kmax^2/2"] == 2 and got.by_condition["k3 > 1/2"] == 1
+
+
+def test_the_other_subsystems_failure_does_not_decide():
+    """(nh,h) at the paper K2 winds the arm into a singular J whatever k3 is: a platform condition judges the
+    platform's decay there; the arm's conditions, and every condition after a blow-up, still fail."""
+    from jaxmm import outcomes as O
+
+    out = np.array([[O.SINGULAR, O.LEFT_FRENET, O.LEFT_FRENET, O.DIVERGED, O.UNRESOLVED]])
+    flags = np.array([[O.FLAG_SINGULAR, O.FLAG_FRENET_ARM, O.FLAG_FRENET_PLATFORM | O.FLAG_FRENET_ARM, 0, 0]])
+    dims3 = ("g", "sample", "subsystem")
+    ds = xr.Dataset(dict(outcome=(("g", "sample"), out), flags=(("g", "sample"), flags),
+                         initial_error=(dims3, np.ones((1, 5, 2))), final_error=(dims3, np.full((1, 5, 2), 0.5)),
+                         rate=(dims3, np.ones((1, 5, 2)))))  # fmt: skip
+    assert C.converged_mask(ds, subsystem=0).tolist() == [[True, True, False, False, False]]
+    assert C.converged_mask(ds, subsystem=1).tolist() == [[False] * 5]
+    assert C.converged_mask(ds).tolist() == [[False] * 5]
+    assert C.converged_mask(ds, "strict", subsystem=0).tolist() == [[False] * 5]
+    ds["final_error"][0, 0, 0] = np.nan  # a non-finite platform error never passes
+    assert not C.converged_mask(ds, subsystem=0)[0, 0]

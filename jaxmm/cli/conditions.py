@@ -29,8 +29,9 @@ def add_parser(sub):
         "theoretical bound and their ratio, the convergence criterion, Kmax, and the Lyapunov function's increases "
         "as counts (figures, conditions.md, conditions.json; one sweep per round in DIR/sweep_<gain>/round_<k>/).",
         epilog=f"Horizon: by default {N_TIME_CONSTANTS:g} time constants of the slowest theoretical rate of the "
-        f"loop tested over round 0's gains (the platform's linearised Samson loop r^2 + k3 r + k2 v^2 = 0 for k3 "
-        f"and K1, Lambda's smallest eigenvalue for Lambda and K2), within [{T_MIN:g}, {T_MAX:g}] s; a shorter "
+        f"loop tested over each round's gains (the platform's linearised Samson loop r^2 + k3 r + k2 v^2 = 0 for k3 "
+        f"and K1, Lambda's smallest eigenvalue for Lambda and K2; in dynamic mode also the subsystem's "
+        f"velocity-error loop Q* Edot = -K E at the paper start), within [{T_MIN:g}, {T_MAX:g}] s; a shorter "
         "--t-final is kept and every gain too slow for it is named in a warning.",
     )
     p.add_argument("--system", required=True, choices=SYSTEM_NAMES, help="the system whose theorem is tested")

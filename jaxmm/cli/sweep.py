@@ -227,7 +227,11 @@ def rerun_representatives(ds, out: Path, ctx) -> list:
         d = base / p["name"]
         quiet = dataclasses.replace(ctx, quiet=True)  # fresh timings per rollout
         cmd = inspect_command(str(out), p["at"]).split()
-        r = inspect_rollout(out, p["at"], d, quiet, exact=True, command=cmd, sims=sims)
+        try:
+            r = inspect_rollout(out, p["at"], d, quiet, exact=True, command=cmd, sims=sims)
+        except InputError as exc:  # the report then lists this one's command instead of its figure
+            ctx.say(f"representative rollout {p['name']} not re-run: {exc}")
+            continue
         s = r["summary"]
         line = (
             f"{s['outcome']}; final errors platform {s['final_error']['platform']:.3g}, arm "

@@ -77,14 +77,16 @@ def plot_condition_study(r, path) -> Path:
     rm = np.array([e.rate_median for e in ev])
     rt = np.array([e.rate_theory for e in ev])
     ax2.semilogx(g, rm, "s", color="C1", ms=3.5, label=f"median {sub} rate, measured")
-    ax2.semilogx(g, rt, "-", color="C1", lw=1, alpha=0.7, label=f"{sub} rate, theory ({c.rate_text.split(' (')[0]})")
+    ax2.semilogx(g, rt, "-", color="C1", lw=1, alpha=0.7, label=f"{sub} rate, theory (slowest loop)")
     ax2.set_ylabel(f"{sub} convergence rate [1/s]", color="C1")
     ax2.set_xlim(lo, hi)
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
     fig.legend(h1 + h2, l1 + l2, fontsize=7, loc="outside lower center", ncols=2)
+    hz = sorted({e.t_final for e in ev})
+    hz_text = f"{hz[0]:.4g} s" if len(hz) == 1 else f"{hz[0]:.3g}-{hz[-1]:.3g} s"
     ax.set_title(f"{SYSTEM_WORDS.get(r.system, r.system)}, {r.mode} mode: {c.text} ({c.theorem})\n"
-                 f"{r.samples} fixed starts near the paper start, horizon {r.t_final:.4g} s, criterion "
+                 f"{r.samples} fixed starts near the paper start, horizon {hz_text}, criterion "
                  f"{r.criterion}, {b.rounds} rounds", fontsize=9)  # fmt: skip
     return _save(fig, path)
 
@@ -121,7 +123,10 @@ def conditions_table(results) -> str:
         bnd = _f(r.bound)
         if r.condition_info.needs_kmax:
             bnd += f" (Kmax {_f(r.kmax_along)} along the runs; paper start {_f(r.bound_paper_start)})"
-        hz = f"{r.t_final:.4g} s" + (" (auto)" if r.horizon_auto else "") + (" **see warnings**" if r.warnings else "")
+        hs = sorted({e.t_final for e in r.evaluations}) or [r.t_final]
+        hz = (f"{hs[0]:.4g} s" if len(hs) == 1 else f"{hs[0]:.4g}-{hs[-1]:.4g} s") + (" (auto)" if r.horizon_auto
+                                                                                    else "")  # fmt: skip
+        hz += " **see warnings**" if r.warnings else ""
         lines.append(f"| {text} | {_bracket_cell(r)} | {bnd} | {margin} | {r.lyapunov.statement(text)} | {hz} "
                      f"| {r.bracket.rounds} |")  # fmt: skip
     return "\n".join(lines) + "\n"
@@ -131,9 +136,9 @@ def _details(r) -> str:
     c = r.condition_info
     out = [f"## {c.text} ({c.theorem})", "", f"**{r.headline()}.**", "",
            f"- Convergence criterion: {r.criterion_text}.",
-           f"- Horizon: {r.t_final:.4g} s"
-           + (f" (auto: the slowest theoretical rate over round 0 is {r.horizon_rate:.3g} 1/s at "
-              f"{r.condition} = {r.horizon_gain:.4g}: {c.rate_text})" if r.horizon_auto else " (given)") + ".",
+           (f"- Horizon: per round, from the slowest theoretical rate of its gains (the slowest of {r.rate_text}); "
+            f"round 0: {r.t_final:.4g} s ({r.horizon_rate:.3g} 1/s at {r.condition} = {r.horizon_gain:.4g})"
+            if r.horizon_auto else f"- Horizon: {r.t_final:.4g} s (given)") + ".",
            f"- Lyapunov function: {r.lyapunov.statement(c.text)}.",
            f"- Search: {r.bracket.status} after {r.bracket.rounds} rounds of "
            f"{len(r.evaluations) // max(r.bracket.rounds, 1)} gains; limits [{r.bracket.lo_limit:.3g}, "
@@ -147,10 +152,11 @@ def _details(r) -> str:
     for w in r.warnings:
         out.append(f"- **Warning**: {w}.")
     out += ["", f"| {r.condition} | passes | converged / starts | median {SUBSYSTEMS[c.subsystem]} rate [1/s] "
-            "| theoretical rate [1/s] | runs with V increasing | round |", "|" + "---|" * 7]  # fmt: skip
+            "| theoretical rate [1/s] | horizon [s] | runs with V increasing | round |", "|" + "---|" * 8]  # fmt: skip
     for e in sorted(r.evaluations, key=lambda e: e.gain):
+        slow = " (too slow)" if e.slow else ""
         out.append(f"| {e.gain:.5g} | {'yes' if e.passed else 'no'} | {e.n_converged} / {e.n} | {_f(e.rate_median)} "
-                   f"| {_f(e.rate_theory)} | {e.lyapunov_increases} | {e.round} |")  # fmt: skip
+                   f"| {_f(e.rate_theory)}{slow} | {e.t_final:.4g} | {e.lyapunov_increases} | {e.round} |")  # fmt: skip
     return "\n".join(out) + "\n"
 
 

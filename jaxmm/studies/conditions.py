@@ -21,9 +21,11 @@ boundary is the smallest passing gain above which every evaluated gain passed.
 
 The horizon: by default several (:data:`N_TIME_CONSTANTS`) time constants of the
 slowest theoretical rate of the loop the condition governs, over the gains of
-round 0 (:func:`choose_horizon`; the platform's linearised Samson loop
+each round (so a round that extends towards slower gains runs longer;
+:func:`choose_horizon`; the platform's linearised Samson loop
 r^2 + k3 r + k2 v^2 = 0 for k3 and K1, Lambda's smallest eigenvalue for Lambda
-and K2; ``Condition.rate``), clamped to [T_MIN, T_MAX]; every evaluated gain
+and K2 (``Condition.rate``), and in dynamic mode also the velocity-error loop
+behind it, :func:`velocity_loop_rate`), clamped to [T_MIN, T_MAX]; every evaluated gain
 whose rate is too slow for the horizon is named in a warning
 (:func:`horizon_warnings`), since a failure there may be slowness rather than
 instability.
@@ -31,10 +33,14 @@ instability.
 "Converged" (``criterion="decay"``, the default) means: outcome "converged", or
 "not converged in time" with the error of the subsystem the condition governs
 (platform for k3 and K1, arm for Lambda and K2) at or below the summary
-tolerance, or below its initial value with a positive tail convergence rate;
-failures of either subsystem (diverged, left Frenet validity, singular,
-numerically unresolved) never count. ``criterion="strict"`` accepts only the
-outcome "converged". :func:`criterion_text` says it in words next to each result.
+tolerance, or below its initial value with a positive tail convergence rate.
+Diverged, non-finite and numerically unresolved runs fail, and so do the
+governed subsystem's own failures; a failure of the other subsystem alone (for
+a platform condition: the arm's singular K_l or J, or its Frenet validity) is
+judged by the governed subsystem's decay instead (the (nh,h) paper gains wind
+the arm into a singular J whatever k3 is). ``criterion="strict"`` accepts only
+the outcome "converged". :func:`criterion_text` says it in words next to each
+result.
 
 The Lyapunov check is counts, never a bare yes/no: over every run of the study,
 how many had an increase of the paper's Lyapunov function at some step, and how
@@ -47,6 +53,7 @@ A study (it runs sweeps); the numerical core never imports it. ``jaxmm condition
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -57,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import outcomes as O
 from ..choices import CONDITION_CRITERIA
 from ..errors import InputError
 from ..outcomes import CONVERGED, NOT_CONVERGED, UNRESOLVED, outcome_name
@@ -312,25 +320,46 @@ def converged_mask(ds, criterion: str = "decay", subsystem: int | None = None, t
     out = val("outcome")
     ok = out == CONVERGED
     if criterion == "decay":
+        judged = out == NOT_CONVERGED
+        if subsystem is not None:  # the other subsystem's own failure classes do not decide this one's
+            judged = judged | _others_failure(out, val("flags") if "flags" in ds else None, subsystem)
         fin, ini, rate = (val(k).astype(float) for k in ("final_error", "initial_error", "rate"))
         if tol is None:
             tol = json.loads(getattr(ds, "attrs", {}).get("summary_config", "{}")).get("tol", SUMMARY_TOL)
         dec = (fin <= tol) | ((fin < ini) & (rate > 0))  # settled (its tail fit may sit at round-off), or decaying
         decaying = np.all(dec, axis=-1) if subsystem is None else dec[..., subsystem]
-        ok = ok | ((out == NOT_CONVERGED) & decaying)
+        finite = np.isfinite(fin).all(axis=-1) if subsystem is None else np.isfinite(fin[..., subsystem])
+        ok = ok | (judged & decaying & finite)
     return ok
 
 
-def criterion_text(condition: Condition, criterion: str, tol: float, t_final: float, samples: int) -> str:
-    """The convergence criterion of a study, in words (written next to each result)."""
+def _others_failure(outcome, flags, subsystem: int):
+    """Runs whose outcome is a failure of the other subsystem alone: for the platform (0), a singular K_l or J
+    (the arm's matrices) or the arm's Frenet validity lost without the platform's; for the arm, none (its
+    reference lives in the platform's frame, so the platform's failures are its own too)."""
+    if subsystem != 0:
+        return np.zeros(np.shape(outcome), bool)
+    arm_frenet = np.zeros(np.shape(outcome), bool)
+    if flags is not None:
+        f = np.asarray(flags).astype(np.int64)
+        arm_frenet = ((f & O.FLAG_FRENET_ARM) != 0) & ((f & O.FLAG_FRENET_PLATFORM) == 0)
+    return (outcome == O.SINGULAR) | ((outcome == O.LEFT_FRENET) & arm_frenet)
+
+
+def criterion_text(condition: Condition, criterion: str, tol: float, t_final, samples: int) -> str:
+    """The convergence criterion of a study, in words (written next to each result); ``t_final``: the
+    horizon in seconds, or a text saying how it was chosen."""
     sub = SUBSYSTEMS[condition.subsystem]
-    head = f"a gain passes when all {samples} starts converge within t = {t_final:.4g} s; converged:"
+    within = f"t = {t_final:.4g} s" if isinstance(t_final, (int, float)) else t_final
+    head = f"a gain passes when all {samples} starts converge within {within}; converged:"
     if criterion == "strict":
         return f"{head} outcome 'converged' (both subsystems' errors <= tol = {tol:g} at the horizon)"
     return (f"{head} outcome 'converged' (both errors <= tol = {tol:g} at the horizon), or 'not converged in "
             f"time' with the {sub} error <= tol or decaying (final < initial, positive rate over the last "
-            f"{100 * (1 - TAIL_START):.0f} % of the horizon); any failure class (diverged, Frenet validity "
-            "lost, singular, numerically unresolved) fails")  # fmt: skip
+            f"{100 * (1 - TAIL_START):.0f} % of the horizon); diverged, non-finite or numerically unresolved "
+            "fails, and so does a failure of the " + sub + " itself (" + ("its Frenet validity lost; the arm's "
+            "singular K_l/J or Frenet validity alone are judged by the platform's decay" if condition.subsystem == 0
+            else "singular K_l/J, Frenet validity lost") + ")")  # fmt: skip
 
 
 # --- the horizon ------------------------------------------------------------------------------------
@@ -342,30 +371,67 @@ def _gains_with(system, condition, value):
     return dataclasses.replace(g, **{condition: v})
 
 
-def loop_rate(system: str, condition: str, value: float) -> float:
+@functools.lru_cache(maxsize=4)
+def _paper_start_inertia(system: str) -> np.ndarray:
+    """Q* (m, m) at rest at the paper start, with the paper's parameters."""
+    from ..systems import get_system
+
+    s = get_system(system)
+    q, zeta, _ = s.split(s.paper_state())
+    return np.asarray(s.reduced(q, jnp.zeros_like(zeta), s.Params()).Qs, dtype=float)
+
+
+def velocity_loop_rate(system: str, gains, subsystem: int) -> float:
+    """Slowest rate (1/s) of the velocity-error loop Q* Edot = -K E (paper (33), at rest: C* = C_K = 0) of
+    one subsystem's block (platform: v, omega; arm: the rest) at the paper start: the smallest eigenvalue of
+    Q*_bb^-1 K_bb. In dynamic mode it is the other half of a loop's speed: with the (nh,h) paper K2 = 0.01
+    the arm's velocity error decays at 0.0067 1/s, with K1 = 1 the platform's at 0.074 1/s."""
+    from ..systems import get_system
+
+    qs = _paper_start_inertia(system)
+    k = np.asarray(get_system(system).K_diag(gains), dtype=float)
+    b = slice(0, 2) if subsystem == 0 else slice(2, len(k))
+    return float(np.min(np.linalg.eigvals(np.linalg.solve(qs[b, b], np.diag(k[b]))).real))
+
+
+def rate_text(system: str, condition: str, mode: str = "dynamic") -> str:
+    """What :func:`loop_rate` takes the minimum of, in words."""
+    c = CONDITIONS[system][condition]
+    if mode != "dynamic":
+        return c.rate_text
+    return (f"{c.rate_text}, and the {SUBSYSTEMS[c.subsystem]}'s velocity-error loop Q* Edot = -K E at the paper "
+            "start")  # fmt: skip
+
+
+def loop_rate(system: str, condition: str, value: float, mode: str = "dynamic") -> float:
     """The slowest theoretical rate (1/s) of the loop ``condition`` governs, at gain ``value`` (others at the
-    paper's values): ``Condition.rate`` of :mod:`jaxmm.systems.theory`."""
-    return CONDITIONS[system][condition].rate(_gains_with(system, condition, value))
+    paper's values): ``Condition.rate`` of :mod:`jaxmm.systems.theory` (the ideal loop), and in dynamic mode
+    the smaller of that and :func:`velocity_loop_rate` of the same subsystem (the velocity loop behind it)."""
+    c = CONDITIONS[system][condition]
+    g = _gains_with(system, condition, value)
+    r = c.rate(g)
+    return r if mode != "dynamic" else min(r, velocity_loop_rate(system, g, c.subsystem))
 
 
 def choose_horizon(system: str, condition: str, gains, n_tc: float = N_TIME_CONSTANTS, t_min: float = T_MIN,
-                   t_max: float = T_MAX) -> tuple[float, float, float]:  # fmt: skip
+                   t_max: float = T_MAX, mode: str = "dynamic") -> tuple[float, float, float]:  # fmt: skip
     """``(t_final, slowest rate, the gain where it is)``: ``n_tc`` time constants of the slowest theoretical
     rate over ``gains``, clamped to [t_min, t_max] (a non-positive rate: t_max)."""
-    rates = np.array([loop_rate(system, condition, g) for g in np.ravel(gains)])
+    rates = np.array([loop_rate(system, condition, g, mode) for g in np.ravel(gains)])
     i = int(np.argmin(rates))
     r = float(rates[i])
     t = t_max if not r > 0 else min(max(n_tc / r, t_min), t_max)
     return float(t), r, float(np.ravel(gains)[i])
 
 
-def horizon_warnings(system: str, condition: str, gains, t_final: float, n_tc: float = N_TIME_CONSTANTS):
-    """Warnings for the gains whose slowest theoretical rate is too slow for the horizon (``n_tc`` / rate >
-    t_final), naming the slowest of them and its rate; [] when none."""
-    c = CONDITIONS[system][condition]
-    g = np.unique(np.asarray(gains, float))
-    rates = np.array([loop_rate(system, condition, x) for x in g])
-    slow = ~(n_tc / np.where(rates > 0, rates, np.nan) <= t_final)
+def horizon_warnings(system: str, condition: str, gains, t_final, n_tc: float = N_TIME_CONSTANTS,
+                     mode: str = "dynamic"):  # fmt: skip
+    """Warnings for the gains whose slowest theoretical rate is too slow for their horizon (``n_tc`` / rate >
+    t_final; ``t_final`` one horizon or one per gain), naming the slowest of them and its rate; [] when none."""
+    g, order = np.unique(np.asarray(gains, float), return_index=True)
+    t_each = np.broadcast_to(np.asarray(t_final, float), np.shape(gains))[order]
+    rates = np.array([loop_rate(system, condition, x, mode) for x in g])
+    slow = ~(n_tc / np.where(rates > 0, rates, np.nan) <= t_each)
     if not slow.any():
         return []
     j = int(np.argmin(np.where(slow, rates, np.inf)))
@@ -373,9 +439,12 @@ def horizon_warnings(system: str, condition: str, gains, t_final: float, n_tc: f
     tau = f"time constant {1 / r:.3g} s" if r > 0 else "not decaying"
     lo, hi = g[slow].min(), g[slow].max()
     where = f"at {condition} = {lo:.4g}" if lo == hi else f"at {condition} in [{lo:.4g}, {hi:.4g}]"
-    return [f"horizon {t_final:.4g} s is shorter than {n_tc:g} time constants of {c.rate_text} {where} "
-            f"({sum(slow)} of {len(g)} gains; slowest {r:.3g} 1/s at {condition} = {g[j]:.4g}, {tau}): a failure "
-            "there may be slowness, not instability"]  # fmt: skip
+    t_text = f"{t_each[0]:.4g} s" if np.all(t_each[slow] == t_each[slow][0]) else "up to " + (
+        f"{t_each[slow].max():.4g} s")  # fmt: skip
+    return [f"horizon {t_text} is shorter than {n_tc:g} time constants of the slowest of "
+            f"{rate_text(system, condition, mode)} {where} ({sum(slow)} of {len(g)} gains; slowest {r:.3g} 1/s at "
+            f"{condition} = {g[j]:.4g}, {tau}): a failure there may be slowness, not instability, and a pass there "
+            "rests on a small decay"]  # fmt: skip
 
 
 # --- one study ------------------------------------------------------------------------
@@ -432,7 +501,8 @@ class Evaluation:
     """One gain of a study: ``n_converged`` of ``n`` starts converged (``passed``: all); ``rate_median``
     (1/s) of the governed subsystem over the starts; ``rate_theory`` its slowest theoretical rate;
     ``lyapunov_increases``: runs whose Lyapunov function increased at some step; ``round``; ``dt``;
-    ``slow``: N_TIME_CONSTANTS / rate_theory exceeds the horizon (a failure may be slowness)."""
+    ``slow``: N_TIME_CONSTANTS / rate_theory exceeds the horizon (a failure may be slowness); ``t_final``: the
+    horizon it ran to, s."""
 
     gain: float
     passed: bool
@@ -445,6 +515,7 @@ class Evaluation:
     round: int
     dt: float
     slow: bool = False
+    t_final: float = math.nan
 
     @property
     def fraction(self) -> float:
@@ -514,6 +585,11 @@ class StudyResult:
     def condition_info(self) -> Condition:
         return CONDITIONS[self.system][self.condition]
 
+    @property
+    def rate_text(self) -> str:
+        """What the theoretical rate is the slowest of (:func:`rate_text`)."""
+        return rate_text(self.system, self.condition, self.mode)
+
     # per evaluated gain, sorted by gain
     def _sorted(self):
         return sorted(self.evaluations, key=lambda e: e.gain)
@@ -553,9 +629,14 @@ class StudyResult:
         inside = f"the empirical boundary lies in ({b.failing:.4g}, {b.passing:.4g}]"
         if b.status == ROUNDS_EXHAUSTED:
             inside += f" (width {b.width:.3g}, not yet {b.rel_width:g}: rounds exhausted)"
+        slow = [e for e in self.evaluations if e.gain == b.failing and e.slow]
+        note = ""
+        if slow:  # then the failure may be slowness: the true boundary may lie lower
+            note = (f"; the failing gain's loop ({slow[0].rate_theory:.3g} 1/s) is too slow for its "
+                    f"{slow[0].t_final:.4g} s horizon, so the boundary may lie lower")  # fmt: skip
         if b.failing is not None and math.isfinite(self.bound) and b.failing >= self.bound:
-            return f"{c.text} fails above its bound {where}: {inside}, at or above {bound}"
-        return f"{c.text} holds with margin {self.margin:.3g}x {where}: {inside}, {bound}"
+            return f"{c.text} fails above its bound {where}: {inside}, at or above {bound}{note}"
+        return f"{c.text} holds with margin {self.margin:.3g}x {where}: {inside}, {bound}{note}"
 
     def _centre(self) -> float:
         return math.sqrt(self.bracket.lo_limit * self.bracket.hi_limit)  # lo = centre * limit, hi = centre / limit
@@ -573,7 +654,7 @@ class StudyResult:
             kmax_along_at=self.kmax_along_at,
             lyapunov=dict(dataclasses.asdict(self.lyapunov), statement=self.lyapunov.statement(c.text)),
             horizon=dict(t_final=self.t_final, auto=self.horizon_auto, slowest_rate=self.horizon_rate,
-                         at_gain=self.horizon_gain, rate=c.rate_text, n_time_constants=N_TIME_CONSTANTS),
+                         at_gain=self.horizon_gain, rate=self.rate_text, n_time_constants=N_TIME_CONSTANTS),
             warnings=list(self.warnings),
             evaluations=[dict(dataclasses.asdict(e), fraction=e.fraction) for e in self._sorted()],
             outcome_counts=self.outcome_counts, samples=self.samples, starts=self.starts,
@@ -585,7 +666,7 @@ def _nan_none(a):
     return [None if not np.isfinite(x) else float(x) for x in np.ravel(a)]
 
 
-def _evaluate_round(ds, system, condition, criterion, k, t_final):
+def _evaluate_round(ds, system, condition, criterion, k, t_final, mode="dynamic"):
     """Evaluations (one per gain) of one round's Dataset."""
     c = CONDITIONS[system][condition]
     dim = next(d for d in ds["outcome"].dims if d != "sample")
@@ -599,14 +680,22 @@ def _evaluate_round(ds, system, condition, criterion, k, t_final):
     evals = []
     for i, gi in enumerate(g):
         r = rate[i][np.isfinite(rate[i])]
-        theory = loop_rate(system, condition, gi)
+        theory = loop_rate(system, condition, gi, mode)
         evals.append(Evaluation(
             gain=float(gi), passed=bool(ok[i].all()), n_converged=int(ok[i].sum()), n=int(ok[i].size),
             rate_median=float(np.median(r)) if r.size else math.nan, rate_theory=theory,
             lyapunov_increases=int(incr[i].sum()),
             outcome_counts={outcome_name(o): int((out[i] == o).sum()) for o in np.unique(out[i])}, round=int(k),
-            dt=float(np.nanmax(dts[i])), slow=not (theory > 0 and N_TIME_CONSTANTS / theory <= t_final)))  # fmt: skip
+            dt=float(np.nanmax(dts[i])), slow=not (theory > 0 and N_TIME_CONSTANTS / theory <= t_final),
+            t_final=float(t_final)))  # fmt: skip
     return evals
+
+
+def _horizons_text(evals) -> str:
+    by = {}
+    for e in evals:
+        by.setdefault(e.round, e.t_final)
+    return ", ".join(f"{t:.4g} s" for _, t in sorted(by.items()))
 
 
 def _lyapunov_count(datasets, system, condition) -> LyapunovCount:
@@ -652,16 +741,17 @@ def condition_study(system, condition, out_dir, *, search: SearchSettings = Sear
     say = log or (lambda m: None)
     bound0 = 0.5 * _paper_start_kmax() ** 2 if c.needs_kmax else theoretical_bound(condition, None, system)
     round0 = np.geomspace(bound0 / search.span, bound0 * search.span, int(search.points))
-    t_auto, r_slow, g_slow = choose_horizon(system, condition, round0)
+    t_auto, r_slow, g_slow = choose_horizon(system, condition, round0, mode=mode)
     warnings = []  # the horizon's (a cap at T_MAX, or the user's shorter one) are horizon_warnings' below
-    horizon = t_auto if t_final is None else float(t_final)
+    horizon = t_auto if t_final is None else float(t_final)  # round 0's; later rounds choose their own
     out = Path(out_dir)
     datasets, dirs, specs = [], [], []
     t0 = time.perf_counter()
 
     def evaluate(gains, k):
         step = study_dt(system, condition, gains, dt)
-        spec = build_spec(system, condition, gains=gains, samples=int(samples), t_final=horizon, dt=step, seed=seed,
+        t_k = choose_horizon(system, condition, gains, mode=mode)[0] if t_final is None else float(t_final)
+        spec = build_spec(system, condition, gains=gains, samples=int(samples), t_final=t_k, dt=step, seed=seed,
                           mode=mode)  # fmt: skip
         if specs and any(
             not np.array_equal(a, b) for a, b in zip(spec.samples().values(), specs[0].samples().values(), strict=True)
@@ -669,12 +759,13 @@ def condition_study(system, condition, out_dir, *, search: SearchSettings = Sear
             raise AssertionError("the Monte-Carlo starts changed between rounds")  # pragma: no cover
         specs.append(spec)
         d = out / f"round_{k}"
-        say(f"conditions: {system} {c.text}: round {k}, {condition} in [{gains.min():.4g}, {gains.max():.4g}]")
+        say(f"conditions: {system} {c.text}: round {k}, {condition} in [{gains.min():.4g}, {gains.max():.4g}], "
+            f"{t_k:.4g} s")  # fmt: skip
         run_sweep(spec, d, progress=progress, settings=settings, log=log)
         ds = open_results(d)
         datasets.append(ds)
         dirs.append(str(d))
-        ev = _evaluate_round(ds, system, condition, criterion, k, horizon)
+        ev = _evaluate_round(ds, system, condition, criterion, k, t_k, mode)
         evals.extend(ev)
         order = np.argsort(np.argsort(gains))  # the round's evaluations come sorted by gain
         return np.array([ev[j].passed for j in order])
@@ -682,7 +773,7 @@ def condition_study(system, condition, out_dir, *, search: SearchSettings = Sear
     evals: list[Evaluation] = []
     bracket = bracket_search(evaluate, bound0, search)
     all_g = [e.gain for e in evals]
-    warnings += horizon_warnings(system, condition, all_g, horizon)
+    warnings += horizon_warnings(system, condition, all_g, [e.t_final for e in evals], mode=mode)
     res = {}
     if c.needs_kmax:
         from ..systems import NHNH
@@ -704,7 +795,9 @@ def condition_study(system, condition, out_dir, *, search: SearchSettings = Sear
             counts[outcome_name(k)] = counts.get(outcome_name(k), 0) + int((o == k).sum())
     starts = {str(k): [float(x) for x in v] for k, v in specs[0].samples().items()}
     return StudyResult(system=system, condition=condition, mode=mode, criterion=criterion,
-                       criterion_text=criterion_text(c, criterion, SUMMARY_TOL, horizon, int(samples)),
+                       criterion_text=criterion_text(c, criterion, SUMMARY_TOL, horizon if t_final is not None else (
+                           f"each round's horizon ({N_TIME_CONSTANTS:g} time constants of the slowest theoretical "
+                           f"rate of its gains, {T_MIN:g}-{T_MAX:g} s: {_horizons_text(evals)})"), int(samples)),
                        bracket=bracket, evaluations=evals, bound=bound, bound_paper_start=bound0,
                        lyapunov=_lyapunov_count(datasets, system, condition), horizon_auto=t_final is None,
                        horizon_rate=r_slow, horizon_gain=g_slow, warnings=warnings, outcome_counts=counts,
