@@ -596,3 +596,17 @@ def test_report_embeds_re_run_rollouts(tmp_path):
     listed = R.build(ds)  # not re-run: the commands are listed instead
     assert not [f for f in listed.figures if f.name.startswith("rollouts/")]
     assert any(b.kind == "p" and "Re-run it with: jaxmm inspect DIR" in b.content for b in listed.blocks)
+
+
+def test_equal_rates_rank_representatives_by_settling_time():
+    """roa_platform_line: every run converges at 0.1127 1/s; the best and worst are told apart by settling."""
+    ds = synth({"init.l": ([-1.0, 0.5, 2.0], "list"), "init.theta_err": ([-1.0, 1.0], "list")})
+    ds["outcome"][:] = 0
+    ds["rate"][:] = 0.1127
+    ds["settling_time"][..., 0] = np.array([[30.0, 20.0], [10.0, 25.0], [40.0, 35.0]])
+    ds["settling_time"][..., 1] = 1.0
+    picks = {p["name"]: p for p in M.representative_runs(ds)}
+    assert picks["best"]["at"] == {"init.l": 0.5, "init.theta_err": -1.0} and "settled first" in picks["best"]["why"]
+    assert picks["worst"]["at"] == {"init.l": 2.0, "init.theta_err": -1.0}
+    assert R.inspect_command("D", {"init.l": -0.6000000000000001, "sample": 3}) == (
+        "jaxmm inspect D --at init.l=-0.6 --at sample=3 --out OUT")  # fmt: skip

@@ -2,9 +2,9 @@
 
     jaxmm simulate --system {nhh,nhnh} [--scenario paper] [--mode dynamic|kinematic] [--t-final T] [--dt DT]
                    [--save-dt S] [--coriolis christoffel|alternative] [--set KEY=VALUE ...] [--reference] --out DIR
-    jaxmm sweep FILE.toml --out DIR [--resume] [--no-report] [--device auto|cpu|gpu]
+    jaxmm sweep FILE.toml --out DIR [--resume] [--no-report] [--no-rollouts] [--device auto|cpu|gpu]
                 [--scheduler local:N|ADDRESS | --shard I/N]     (see jaxmm.studies.sweep.dist and .shard)
-    jaxmm sweep --merge DIR [--no-report]
+    jaxmm sweep --merge DIR [--no-report] [--no-rollouts]
     jaxmm report DIR [--no-rollouts]
     jaxmm inspect DIR --at KEY=VALUE ... --out OUT            (one rollout of a finished sweep, in full)
     jaxmm tune --system S --gains gains.k3,... --out DIR      (see jaxmm.studies.tune)

@@ -135,11 +135,12 @@ def _values_text(vals) -> str:
 
 
 def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False, save_dt: float = 0.01,
-                    command=None, sims: dict | None = None) -> dict:  # fmt: skip
+                    command=None, sims: dict | None = None, only_figures=None) -> dict:  # fmt: skip
     """Re-run the rollout of the sweep in ``sweep_dir`` at ``at`` ({key: value}) and write it into ``out``
     (see the module docstring); returns :func:`jaxmm.cli.simulate.write_run`'s result plus ``at`` (the
     coordinates used), ``notes``, ``stored`` (the store's metrics of that run) and ``agrees``. ``sims``: a
-    cache of Simulators by step across calls on one sweep (one compilation for several rollouts)."""
+    cache of Simulators by step across calls on one sweep (one compilation for several rollouts);
+    ``only_figures``: draw only these figures (default: every one ``jaxmm simulate`` draws)."""
     import numpy as np
 
     from ..io import json_safe
@@ -203,7 +204,7 @@ def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False,
         "stored_in_sweep": stored,
         "agrees_with_sweep": agrees,
     }
-    written = write_run(out, sim=sim, res=res, sc=sc, title=title, info=info, ctx=ctx)
+    written = write_run(out, sim=sim, res=res, sc=sc, title=title, info=info, ctx=ctx, only_figures=only_figures)
     return dict(written, at=chosen, notes=notes, stored=stored, agrees=agrees, run_index=flat)
 
 

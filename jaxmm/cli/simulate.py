@@ -222,11 +222,11 @@ def run(args, ctx) -> int:
     return 0
 
 
-def write_run(out: Path, *, sim, res, sc, title: str, info: dict, ctx) -> dict:
+def write_run(out: Path, *, sim, res, sc, title: str, info: dict, ctx, only_figures=None) -> dict:
     """Write one rollout ``res`` (unbatched, of ``sim`` from scenario ``sc``) into ``out``: trajectory.npz, the
     figures (:mod:`jaxmm.report.figures`) and run.json (``info``'s entries first, then what every run records;
     written last, so its presence marks a complete run). Returns the paths, the diagnostics and the summary.
-    ``jaxmm simulate`` and ``jaxmm inspect`` both write through here."""
+    ``jaxmm simulate`` and ``jaxmm inspect`` both write through here; ``only_figures``: draw only these."""
     import numpy as np
 
     from ..io import json_safe, provenance, write_atomic, write_json_atomic
@@ -268,9 +268,9 @@ def write_run(out: Path, *, sim, res, sc, title: str, info: dict, ctx) -> dict:
         flags=dict(diag["first_flag_times"]),
     )
     fig_paths = []
-    names = figures.figure_names(system.name, sim.mode)
+    names = [n for n in figures.figure_names(system.name, sim.mode) if only_figures is None or n in only_figures]
     with ctx.step("figures", f"drawing {len(names)} figures"):
-        for name, fig in figures.simulate_figures(view).items():
+        for name, fig in figures.simulate_figures(view, names).items():
             fig_paths.append(figures.save_png(fig, out / name))
 
     record = dict(info)

@@ -208,7 +208,8 @@ def render(out: Path, ctx=None, rollouts: bool = True) -> int:
 
 def rerun_representatives(ds, out: Path, ctx) -> list:
     """Re-run the report's representative rollouts (:func:`jaxmm.report.maps.representative_runs`) with
-    ``jaxmm inspect``'s code into ``out/report/rollouts/<name>/``; returns what the report embeds."""
+    ``jaxmm inspect``'s code into ``out/report/rollouts/<name>/`` (trajectory.npz, run.json and the error
+    figure the report embeds; the command in the report draws every figure); returns what the report embeds."""
     import dataclasses
     import shutil
 
@@ -228,7 +229,9 @@ def rerun_representatives(ds, out: Path, ctx) -> list:
         quiet = dataclasses.replace(ctx, quiet=True)  # fresh timings per rollout
         cmd = inspect_command(str(out), p["at"]).split()
         try:
-            r = inspect_rollout(out, p["at"], d, quiet, exact=True, command=cmd, sims=sims)
+            r = inspect_rollout(
+                out, p["at"], d, quiet, exact=True, command=cmd, sims=sims, only_figures=("errors.png",)
+            )  # the rest: the command, when wanted (8 s each)
         except InputError as exc:  # the report then lists this one's command instead of its figure
             ctx.say(f"representative rollout {p['name']} not re-run: {exc}")
             continue

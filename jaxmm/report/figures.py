@@ -296,9 +296,9 @@ _MAKERS = {
 }
 
 
-def simulate_figures(view: TrajectoryView) -> dict:
-    """{file name: matplotlib Figure} for one run, in the order of :data:`FIGURES`."""
-    return {name: _MAKERS[name](view) for name in figure_names(view.system, view.mode)}
+def simulate_figures(view: TrajectoryView, only=None) -> dict:
+    """{file name: matplotlib Figure} for one run, in the order of :data:`FIGURES` (``only``: those names)."""
+    return {name: _MAKERS[name](view) for name in figure_names(view.system, view.mode) if only is None or name in only}
 
 
 def save_png(fig, path):

@@ -391,11 +391,17 @@ def representative_runs(ds, max_picks: int = 4) -> list[dict]:
         picks.append(dict(name=name, title=title, why=why, pos=dict(zip(dims, pos, strict=True)),
                           at=_at(ds, dims, pos), pos_t=pos))  # fmt: skip
 
+    settle = np.asarray(m["settling"].transpose(*dims).values, float).ravel()
     good = np.flatnonzero((conv & ok & np.isfinite(rate)).ravel())
-    if good.size:
+    by_rate = good.size > 1 and uniform_value(rate.ravel()[good]) is None  # equal rates rank nothing: settling does
+    if good.size and by_rate:
         i = good[np.argmax(rate.ravel()[good])]
         add("best", "best: the highest rate", f"converged, the highest rate of the slower subsystem "
             f"({fmt(rate.ravel()[i])} 1/s)", i)  # fmt: skip
+    elif good.size:
+        i = good[np.argmin(settle[good])]
+        add("best", "best: the earliest settled", f"converged, settled first ({fmt(settle[i])} s; the rates are "
+            f"all {fmt(rate.ravel()[i])} 1/s)", i)  # fmt: skip
     bad = np.flatnonzero((~conv & ok).ravel())
     if bad.size:
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -403,9 +409,12 @@ def representative_runs(ds, max_picks: int = 4) -> list[dict]:
         i = bad[np.argmax(ratio[bad])]
         add("worst", "worst: the largest final / initial error", f"{outcome_label(int(codes.ravel()[i]), names)}, "
             f"final / initial error {fmt(ratio[i])}", i)  # fmt: skip
-    elif good.size > 1:
+    elif good.size > 1 and by_rate:
         i = good[np.argmin(rate.ravel()[good])]
         add("worst", "worst: the lowest rate", f"every run converged; the lowest rate ({fmt(rate.ravel()[i])} 1/s)", i)
+    elif good.size > 1:
+        i = good[np.argmax(settle[good])]
+        add("worst", "worst: the latest settled", f"every run converged; settled last ({fmt(settle[i])} s)", i)
     order = [d for d in dims if d != SAMPLE and is_gain(key_of(ds, d))] + [
         d for d in dims if d != SAMPLE and not is_gain(key_of(ds, d))]  # fmt: skip
     crossings = []  # (dim, lower position, upper position): neighbours along dim, one converged and one not

@@ -288,7 +288,8 @@ MAX_LYAPUNOV_ROWS = 25
 
 def inspect_command(sweep_dir: str, at: dict) -> str:
     """The command that re-runs one rollout of the sweep in ``sweep_dir`` (``at``: {key: value})."""
-    args = " ".join(f"--at {k}={v!r}" if isinstance(v, float) else f"--at {k}={v}" for k, v in at.items())
+    # 6 digits name a grid value unambiguously (inspect takes the nearest) and read better than repr's 17
+    args = " ".join(f"--at {k}={v:.6g}" if isinstance(v, float) else f"--at {k}={v}" for k, v in at.items())
     return f"jaxmm inspect {sweep_dir} {args} --out OUT"
 
 
@@ -302,8 +303,9 @@ def _representative(ds, blocks, add_fig, rollouts, sweep_dir):
     done = {r["name"]: r for r in (rollouts or [])}
     text = ("A few rollouts re-run one by one from the sweep's coordinates (the best, the worst, one on each side "
             "of an empirical boundary). ")  # fmt: skip
-    text += ("Each is re-run in full by the command under it (trajectory, every figure and run.json, as "
-             "`jaxmm simulate` writes them); the error figure of each is shown."
+    text += ("Each was re-run from the sweep file (its trajectory.npz and run.json are in the directory named "
+             "under it) and its error figure is shown; the command under it re-runs it with every figure "
+             "`jaxmm simulate` draws."
              if done else "They were not re-run for this report; the command under each does it.")  # fmt: skip
     blocks.append(Block("p", text))
     for p in picks:
