@@ -29,7 +29,7 @@ __version__ = "0.1.0"
 
 # public name -> the module that defines it (loaded on first access, PEP 562)
 _EXPORTS = {
-    "InputError": "errors",
+    "InputError": "errors", "NumericsWarning": "errors",
     "Settings": "runtime", "use_host_devices": "runtime",
     "Result": "simulate", "Simulator": "simulate", "grid": "simulate", "stack": "simulate", "step_plan": "simulate",
     "VectorField": "integrate", "rk4_step": "integrate", "rollout": "integrate",

@@ -23,7 +23,15 @@ class Diagnostics:
     same per flag, in bit order (:data:`jaxmm.outcomes.FLAG_BITS`); ``peak_tau`` (n_tau,):
     max |tau_i| over the run; ``min_margin_platform``, ``min_margin_arm``: the
     smallest 1 - c l met; ``min_rcond``: smallest reciprocal condition number
-    of K_l or J; ``max_kl_norm``: largest spectral norm of K_l (nh,nh) or J (nh,h).
+    of K_l or J; ``max_kl_norm``: largest spectral norm of K_l (nh,nh) or J (nh,h);
+    ``det_last``: the signed determinant of K_l or J at the last step folded in
+    (NaN before the first), kept to see its sign change.
+
+    The SINGULAR flag is raised at a step where rcond < singular_tol *or* where
+    det changed sign since the previous step: the matrix passed through a
+    singularity between the two samples (a fast crossing that rcond, sampled once
+    per step, can miss). ``first_step`` of SINGULAR is then the step after the
+    crossing.
     """
 
     flags: jax.Array
@@ -34,6 +42,7 @@ class Diagnostics:
     min_margin_arm: jax.Array
     min_rcond: jax.Array
     max_kl_norm: jax.Array
+    det_last: jax.Array
 
 
 def init(n_tau: int, dtype) -> Diagnostics:
@@ -47,19 +56,22 @@ def init(n_tau: int, dtype) -> Diagnostics:
         min_margin_arm=inf,
         min_rcond=inf,
         max_kl_norm=jnp.zeros((), dtype),
+        det_last=jnp.array(jnp.nan, dtype),
     )
 
 
 def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagnostics:
     """Fold the state ``x`` at step index ``step`` and its StepInfo into ``d``."""
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(info.tau))
+    # det changed sign since the last step: a singularity was crossed in between (NaN compares false)
+    crossed = jnp.sign(info.det) * jnp.sign(d.det_last) < 0
     # Each flag needs its condition observed: a NaN margin or rcond (a state that
     # already blew up) raises only NONFINITE, not every other flag too.
     new = (
         jnp.where(finite, 0, FLAG_NONFINITE)
         | jnp.where(info.margin_platform <= frenet_tol, FLAG_FRENET_PLATFORM, 0)
         | jnp.where(info.margin_arm <= frenet_tol, FLAG_FRENET_ARM, 0)
-        | jnp.where(info.rcond < singular_tol, FLAG_SINGULAR, 0)
+        | jnp.where((info.rcond < singular_tol) | crossed, FLAG_SINGULAR, 0)
     ).astype(jnp.int32)
     first = jnp.where((d.first_flag_step < 0) & (new != 0), step, d.first_flag_step).astype(jnp.int32)
     bits = jnp.array(FLAG_BITS, jnp.int32)
@@ -73,4 +85,5 @@ def update(d: Diagnostics, step, x, info, *, singular_tol, frenet_tol) -> Diagno
         min_margin_arm=jnp.fmin(d.min_margin_arm, info.margin_arm),
         min_rcond=jnp.fmin(d.min_rcond, info.rcond),
         max_kl_norm=jnp.fmax(d.max_kl_norm, info.kl_norm),
+        det_last=jnp.asarray(info.det, d.det_last.dtype),
     )

@@ -7,3 +7,11 @@ class InputError(ValueError):
     The CLI turns it into a one-line message and exit code 2. It is never raised
     inside compiled code (there, problems are diagnostic codes).
     """
+
+
+class NumericsWarning(UserWarning):
+    """A result that is numerically unresolved (RK4 met |lambda dt| beyond its stability bound) or non-finite.
+
+    Issued once per :meth:`jaxmm.Simulator.run`, naming the rollouts and the step that would resolve them; the
+    CLI prints it as ``jaxmm: warning: ...`` and records it in its output files.
+    """

@@ -86,18 +86,19 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
         return _summ.update(acc, k, x, info, dt=dt, t_tail=cfg.tail_start * n_steps * dt, cfg=cfg,
                             singular_tol=singular_tol, frenet_tol=frenet_tol)  # fmt: skip
 
-    def step(carry, j):
-        x, acc, k, tau_saved = carry
+    def step(carry, _):
+        x, acc, k, tau_saved, first = carry
         x_new, info = field_step(field, x, dt, args)
         # The saved torque is the one applied at the block's first state (RK4 stage 1);
         # selecting it here keeps a single RK4 copy in the compiled loop body.
-        tau_saved = jnp.where(j == 0, info.tau, tau_saved)
-        return (x_new, upd(acc, k, x, info), k + 1, tau_saved), None
+        tau_saved = jnp.where(first, info.tau, tau_saved)
+        return (x_new, upd(acc, k, x, info), k + 1, tau_saved, jnp.array(False)), None
 
     def block(carry, _):
         x, acc, k = carry
         tau0 = jnp.zeros(tau_shape.shape, tau_shape.dtype)
-        (x_end, acc, k, tau), _ = jax.lax.scan(step, (x, acc, k, tau0), jnp.arange(save_every))
+        # No xs: nothing of size save_every is materialised (a sweep saves nothing, so save_every = n_steps).
+        (x_end, acc, k, tau, _), _ = jax.lax.scan(step, (x, acc, k, tau0, jnp.array(True)), None, length=save_every)
         return (x_end, acc, k), (x, tau)
 
     acc0 = _summ.init(tau_shape.shape[0], x0.dtype)

@@ -37,10 +37,14 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     the file is moved over ``path`` with :func:`os.replace` (atomic on POSIX
     and Windows for one filesystem). Any exception (KeyboardInterrupt
     included) removes the temporary file and leaves an existing ``path``
-    untouched. Returns ``path`` as a Path.
+    untouched. Returns ``path`` as a Path. An OSError that names no file (a full
+    disk: ``[Errno 28]``) is raised again naming ``path``.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise _naming(exc, path) from exc
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -48,11 +52,22 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
             os.fsync(f.fileno())
         os.chmod(tmp, _default_mode())  # mkstemp creates 0o600
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not exc.filename:
+            raise _naming(exc, path) from exc
         raise
     return path
+
+
+def _naming(exc: OSError, path) -> OSError:
+    """``exc`` with ``path`` as its file name (the same errno and message), unless it names one already."""
+    if exc.filename:
+        return exc
+    return (
+        type(exc)(exc.errno, exc.strerror or str(exc), str(path)) if exc.errno else OSError(None, str(exc), str(path))
+    )
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:

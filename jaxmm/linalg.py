@@ -1,8 +1,9 @@
-"""Closed-form extreme singular values of small matrices.
+"""Closed-form extreme singular values and determinants of small matrices.
 
 XLA's SVD and symmetric eigensolvers are iterative loops; inside an RK4 scan
 they dominate the cost of the diagnostics. For the 2x2 K_l and the 3x3 J the
-eigenvalues of M^T M have closed forms.
+eigenvalues of M^T M have closed forms, and so do their signed determinants
+(cofactor expansion: no pivoting, traceable by the closed-form generator).
 """
 
 from __future__ import annotations
@@ -34,3 +35,13 @@ def extreme_singular_values(M):
     A = M.T @ M
     lo, hi = _sym2_eigs(A) if M.shape == (2, 2) else _sym3_eigs(A)
     return jnp.sqrt(jnp.maximum(lo, 0.0)), jnp.sqrt(jnp.maximum(hi, 0.0))
+
+
+def det(M):
+    """The determinant of a 2x2 or 3x3 matrix, in closed form (its sign tells a singular pass between steps)."""
+    if M.shape == (2, 2):
+        return M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    if M.shape != (3, 3):
+        raise ValueError(f"det: expected a 2x2 or 3x3 matrix, got shape {M.shape}")
+    return (M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+            + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]))  # fmt: skip

@@ -17,14 +17,14 @@ from __future__ import annotations
 FLAG_NONFINITE = 1  # a state or torque became NaN/inf
 FLAG_FRENET_PLATFORM = 2  # the platform left its Frenet validity region, 1 - c l <= tol
 FLAG_FRENET_ARM = 4  # the (nh,nh) tip left its Frenet validity region
-FLAG_SINGULAR = 8  # K_l (nh,nh) or J (nh,h) near-singular: rcond < tol
+FLAG_SINGULAR = 8  # K_l (nh,nh) or J (nh,h) near-singular (rcond < tol) or passed through singular (det sign change)
 
 # In bit order; Diagnostics.first_step lists the first step of each flag in this order.
 FLAG_NAMES = {
     FLAG_NONFINITE: "non-finite state or torque",
     FLAG_FRENET_PLATFORM: "platform Frenet validity lost (1 - c l <= 0)",
     FLAG_FRENET_ARM: "arm Frenet validity lost (1 - c l_m <= 0)",
-    FLAG_SINGULAR: "K_l or J near-singular",
+    FLAG_SINGULAR: "K_l or J near-singular or crossed singular",
 }
 FLAG_BITS = tuple(FLAG_NAMES)
 

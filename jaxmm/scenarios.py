@@ -22,6 +22,7 @@ from ._pytree import frozen, leaf_names
 from .choices import SCENARIOS
 from .errors import InputError
 from .keys import Key, parse_key
+from .models.mobile_manipulator import POSITIVE_PARAMS
 from .paths import frenet
 from .systems import System, get_system
 
@@ -69,8 +70,8 @@ def _lambda_matrix(key, nums):
         M = np.diag(nums)
     elif len(nums) == 4:
         M = np.array(nums).reshape(2, 2)
-        if not np.allclose(M, M.T):
-            raise InputError(f"{key}: Lambda must be symmetric, got {nums}")
+        if M[0, 1] != M[1, 0]:  # exactly: the theory (Lambda > I/2) is about a symmetric Lambda
+            raise InputError(f"{key}: Lambda must be symmetric (entries 2 and 3 equal), got {nums}")
     else:
         raise InputError(f"{key}: Lambda takes 1 (times I), 2 (diagonal) or 4 (2x2) numbers, got {len(nums)}")
     return jnp.asarray(M)
@@ -120,7 +121,12 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
 
     ``overrides``: a mapping ``{"gains.K2": "10", ...}`` or a list of
     ``"KEY=VALUE"`` strings. Raises InputError naming the key for an unknown
-    group, name, or a malformed value.
+    group, name, or a malformed value, and for a physical parameter that must be
+    positive (masses, inertias, lengths, wheel radius, half track:
+    :data:`jaxmm.models.mobile_manipulator.POSITIVE_PARAMS`) set to zero or less.
+    Gains are not judged: gains outside the theorems' sufficient conditions are
+    allowed (:func:`jaxmm.systems.theory.violated` says which they violate);
+    Lambda must be symmetric, but may be indefinite.
     """
     system = get_system(system)
     x0 = np.array(sc.x0, dtype=float)
@@ -145,6 +151,8 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
         elif k.group == "x0":
             x0[system.state_names.index(k.name)] = v
         else:
+            if k.name in POSITIVE_PARAMS and not v > 0:
+                raise InputError(f"{text} = {value}: {POSITIVE_PARAMS[k.name]} must be positive")
             for g in ("plant", "nominal") if k.group == "params" else (k.group,):
                 parts[g][k.name] = v
     if init:

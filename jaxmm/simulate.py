@@ -25,21 +25,32 @@ import dataclasses
 import itertools
 import math
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .diagnostics import Diagnostics
-from .errors import InputError
+from .errors import InputError, NumericsWarning
 from .fields import RHS_CHOICES, build_field, resolve_backend
 from .integrate import rollout
 from .models.lagrange import CORIOLIS_FACTORIZATIONS
+from .outcomes import DIVERGED, FLAG_NONFINITE, SINGULAR, UNRESOLVED
+from .resources import available_memory, fmt_bytes
 from .runtime import BACKENDS, Settings
 from .summaries import RK4_STABILITY_BOUND, SummaryConfig
 from .systems import MODES, System, get_system
 
 _ARGS = ("x0", "gains", "plant", "nominal", "task")
+# A rollout counts its steps in int32 (the scan's step index, the diagnostics' first steps): at most this many.
+MAX_STEPS = 2**31 - 1
+# With dt = "auto", a result still numerically unresolved at its step is rerun at half the step, at most this many
+# times (sweeps: per rollout; Simulator: the whole batch).
+AUTO_REFINEMENTS = 3
+# Bytes of working memory per rollout besides its saved trajectory (state, RK4 stages, accumulators, inputs,
+# outputs): a generous estimate, used only to refuse batches that cannot fit.
+ROLLOUT_WORKING_BYTES = 16 * 1024
 
 
 def _stderr(msg: str):
@@ -53,19 +64,45 @@ def step_plan(t_final: float, dt: float, save_dt: float | None):
     ``dt`` is an upper bound: the step used is t_final / ceil(t_final / dt);
     ``save_every`` is the whole number of steps nearest to save_dt / dt_used
     that divides n_steps (``save_dt=None``: only the start and end states).
+    InputError for a non-positive or non-finite value, and for more than
+    :data:`MAX_STEPS` steps (the step index is int32), naming the step that fits.
     """
     for key, val in (("t_final", t_final), ("dt", dt)):
-        if not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+        if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val <= 0:
             raise InputError(f"{key} must be a positive finite number of seconds, got {val!r}")
-    n_steps = max(1, math.ceil(t_final / dt - 1e-9))
+    ratio = t_final / dt  # may be inf (dt = 1e-320)
+    if not ratio - 1e-9 <= MAX_STEPS:
+        raise InputError(f"t_final / dt = {t_final:g} s / {dt:g} s = {ratio:.4g} RK4 steps: more than the "
+                         f"{MAX_STEPS} a rollout can count (its step index is int32); use dt >= "
+                         f"{t_final / MAX_STEPS:.4g} s or a shorter t_final")  # fmt: skip
+    n_steps = max(1, math.ceil(ratio - 1e-9))
     dt_used = t_final / n_steps
     if save_dt is None:
         return n_steps, dt_used, n_steps
     if not isinstance(save_dt, (int, float)) or not math.isfinite(save_dt) or save_dt <= 0:
         raise InputError(f"save_dt must be a positive finite number of seconds, got {save_dt!r}")
     want = max(1, min(n_steps, round(save_dt / dt_used)))
-    divisors = [k for k in range(1, n_steps + 1) if n_steps % k == 0] if n_steps < 10**7 else [1]
-    return n_steps, dt_used, min(divisors, key=lambda k: (abs(k - want), k))
+    return n_steps, dt_used, min(_divisors(n_steps), key=lambda k: (abs(k - want), k))
+
+
+def _divisors(n: int) -> list[int]:
+    """The divisors of n, ascending (O(sqrt n): 46341 trials at n = 2**31)."""
+    small, large, k = [], [], 1
+    while k * k <= n:
+        if n % k == 0:
+            small.append(k)
+            if k * k != n:
+                large.append(n // k)
+        k += 1
+    return small + large[::-1]
+
+
+def finest_class(t_final: float, dt_max: float) -> int:
+    """The largest k for which a step of dt_max / 2**k keeps the step count within :data:`MAX_STEPS` (>= 0)."""
+    k = max(0, int(math.floor(math.log2(MAX_STEPS * dt_max / t_final))))
+    while k > 0 and math.ceil(t_final / (dt_max / 2**k) - 1e-9) > MAX_STEPS:
+        k -= 1
+    return k
 
 
 def _treedef(tree):
@@ -127,6 +164,8 @@ class Result:
     batch_size: int | None
     dt: float
     field_kind: str = "reference"
+    n_steps: int = 0  # RK4 steps of size dt to the horizon
+    save_every: int = 0  # steps between saved states
 
     def column(self, name: str) -> np.ndarray:
         """A state entry by its layout name, shape (..., n_save + 1)."""
@@ -139,7 +178,15 @@ class Simulator:
     Args:
       system: "nhh" or "nhnh" (or a System).
       t_final: horizon in seconds (> 0).
-      dt: largest RK4 step in seconds (> 0); see :func:`step_plan`.
+      dt: largest RK4 step in seconds (> 0; see :func:`step_plan`), or "auto": each :meth:`run` picks one step
+        for its whole batch from the closed loop's stiffness at the start (:meth:`stiffness`): the largest
+        dt_max / 2**k with |lambda dt| <= dt_safety * 2.78 for every rollout (:func:`dt_classes`; the
+        batch's saved trajectories then share their save times), and reruns the batch at half the step,
+        up to :data:`AUTO_REFINEMENTS` times, while a rollout is still numerically unresolved along the
+        motion (:func:`needs_smaller_step`). The step used is the result's ``dt``.
+      dt_max, dt_safety: with dt = "auto", the largest step and the target fraction of RK4's bound.
+      warn_numerics: warn when a result is numerically unresolved or non-finite (sweeps, which class
+        every rollout's outcome, turn it off).
       mode: "dynamic" (plant + dynamic controller) or "kinematic" (zeta = zeta_r).
       save_dt: interval of the saved trajectory (None: start and end only).
       coriolis: "christoffel" (default; C_K = 0) or "alternative".
@@ -163,11 +210,18 @@ class Simulator:
         Settings(): nothing read from the environment).
       log: called with a message before long work (a derivation); default: a line
         on stderr; None: silent.
+
+    :meth:`run` refuses (InputError) a batch whose saved trajectory cannot fit in
+    this machine's available memory, and warns (:class:`jaxmm.errors.NumericsWarning`,
+    once per run) when a result is numerically unresolved or non-finite
+    (:func:`numerics_message`).
     """
 
     def __init__(self, system, *, t_final, dt, mode="dynamic", save_dt=None, coriolis="christoffel",
                  correction=True, singular_tol=1e-6, frenet_tol=0.0, summary=None, dtype="float64",
-                 rhs="generated", backend="auto", shard=True, settings=None, log=_stderr):  # fmt: skip
+                 rhs="generated", backend="auto", shard=True, settings=None, log=_stderr, dt_max=1e-2,
+                 dt_safety=0.7, warn_numerics=True):  # fmt: skip
+        self._init_args = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         self.system = get_system(system)
         if mode not in MODES:
             raise InputError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -197,7 +251,21 @@ class Simulator:
         except ValueError as e:
             raise InputError(str(e)) from None
         self.t_final = float(t_final) if isinstance(t_final, (int, float)) else t_final
-        self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt, save_dt)
+        self.auto = isinstance(dt, str) and dt == "auto"
+        if isinstance(dt, str) and not self.auto:
+            raise InputError(f'dt must be a positive number of seconds or "auto", got {dt!r}')
+        self.dt_max, self.dt_safety = dt_max, dt_safety
+        if self.auto:
+            for key, val in (("dt_max", dt_max), ("dt_safety", dt_safety)):
+                if not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+                    raise InputError(f"{key} must be a positive finite number, got {val!r}")
+            if dt_safety > 1:
+                raise InputError(f"dt_safety must be in (0, 1], got {dt_safety!r}")
+        self.save_dt = save_dt
+        self.warn_numerics = bool(warn_numerics)
+        # With dt = "auto" the plan below is that of the largest step (class 0); each run picks its class.
+        self.n_steps, self.dt, self.save_every = step_plan(self.t_final, dt_max if self.auto else dt, save_dt)
+        self._classes: dict[int, Simulator] = {}
         self.n_save = self.n_steps // self.save_every
         self._opts = dict(singular_tol=float(singular_tol), frenet_tol=float(frenet_tol),
                           summary=summary if summary is not None else SummaryConfig())  # fmt: skip
@@ -299,8 +367,63 @@ class Simulator:
         return fn(x0, gains, plant, nominal, task)
 
     def run(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> Result:
-        """Run the rollout(s); omitted arguments take the paper scenario's values."""
-        args, in_axes, size = self.prepare(x0, gains, plant, nominal, task)
+        """Run the rollout(s); omitted arguments take the paper scenario's values.
+
+        Warns (:class:`~jaxmm.errors.NumericsWarning`, once) when the result is numerically unresolved or
+        non-finite; InputError, before computing, when its saved trajectory cannot fit in memory."""
+        kw = dict(x0=x0, gains=gains, plant=plant, nominal=nominal, task=task)
+        res = self._run_auto(kw) if self.auto else self._run(kw)
+        msg = numerics_message(res, self.dt_safety) if self.warn_numerics else None
+        if msg is not None:
+            warnings.warn(NumericsWarning(msg), stacklevel=2)
+        return res
+
+    def _class(self, k: int) -> Simulator:
+        """The fixed-step simulator of step class k (dt_max / 2**k) of a dt = "auto" simulator (cached; it
+        shares this simulator's built vector fields, which do not depend on the step)."""
+        if k not in self._classes:
+            sim = Simulator(**dict(self._init_args, dt=self.dt_max / 2**k))
+            sim._fields = self._fields
+            self._classes[k] = sim
+        return self._classes[k]
+
+    def _run_auto(self, kw: dict) -> Result:
+        k_cap = finest_class(self.t_final, self.dt_max)
+        stiff = np.atleast_1d(self.stiffness(**kw))
+        k = min(int(np.max(dt_classes(stiff, self.dt_max, self.dt_safety))), k_cap)
+        for attempt in range(AUTO_REFINEMENTS + 1):
+            res = self._class(k)._run(kw)
+            unresolved = np.any(needs_smaller_step(res.summary, self._opts["singular_tol"]))
+            if not unresolved or attempt == AUTO_REFINEMENTS or k >= k_cap:
+                break
+            k += 1
+        self.n_traces = sum(c.n_traces for c in self._classes.values())
+        return res
+
+    def trajectory_bytes(self, batch_size: int | None) -> int:
+        """Memory a run of ``batch_size`` rollouts needs (bytes, an estimate): its saved states and torques
+        twice (XLA's buffers and the result's arrays) plus :data:`ROLLOUT_WORKING_BYTES` per rollout."""
+        b = max(1, batch_size or 1)
+        saved = (self.n_save + 1) * (self.system.n_x + len(self.system.tau_names)) * self.dtype.itemsize
+        return b * (2 * saved + ROLLOUT_WORKING_BYTES)
+
+    def check_memory(self, batch_size: int | None):
+        """InputError, naming the sizes and what to change, when :meth:`trajectory_bytes` exceeds the memory
+        available on this machine (:func:`jaxmm.resources.available_memory`)."""
+        need, have = self.trajectory_bytes(batch_size), available_memory()
+        if have is None or need <= have:
+            return
+        b = max(1, batch_size or 1)
+        raise InputError(
+            f"{b} rollout{'s' if b > 1 else ''} x {self.n_save + 1} saved states x "
+            f"({self.system.n_x} + {len(self.system.tau_names)}) values x {self.dtype.itemsize} bytes needs about "
+            f"{fmt_bytes(need)}, more than the {fmt_bytes(have)} of memory available here; save less often "
+            f"(a larger save_dt, --save-dt), shorten t_final or run fewer rollouts at once"
+        )
+
+    def _run(self, kw: dict) -> Result:
+        args, in_axes, size = self.prepare(**kw)
+        self.check_memory(size)
         field = self.field(args, in_axes)
         sharding = batch_sharding(size) if self.shard else None
         placed = args
@@ -314,7 +437,7 @@ class Simulator:
             system=self.system, mode=self.mode, t=t, state=np.asarray(xs), tau=np.asarray(taus),
             diagnostics=jax.tree_util.tree_map(np.asarray, diag),
             summary={k: np.asarray(v) for k, v in metrics.items()}, inputs=args, batch_size=size, dt=self.dt,
-            field_kind=field.kind,
+            field_kind=field.kind, n_steps=self.n_steps, save_every=self.save_every,
         )  # fmt: skip
 
     def stiffness(self, x0=None, gains=None, plant=None, nominal=None, task=None) -> np.ndarray:
@@ -365,6 +488,21 @@ def batch_sharding(batch_size: int | None):
     return NamedSharding(mesh, PartitionSpec("batch"))
 
 
+def needs_smaller_step(summary: dict, singular_tol: float) -> np.ndarray:
+    """Which rollouts of a result (its ``summary``) dt = "auto" reruns at half the step: the numerically
+    unresolved ones, and those classed "singular" only by a sign change of det K_l / det J between two steps
+    (rcond never below ``singular_tol``) after which RK4 met a step beyond its bound or the state blew up:
+    the step may have jumped across an approach to the singularity it could not resolve, so the answer may
+    be the integrator's rather than the closed loop's. A genuine fast crossing (the (nh,h) arm through
+    sin th3 = 0) stays resolved and is not rerun."""
+    outcome = np.atleast_1d(summary["outcome"])
+    blown = (np.atleast_1d(summary["max_lam_dt"]) > RK4_STABILITY_BOUND) | (
+        (np.atleast_1d(summary["flags"]) & FLAG_NONFINITE) != 0
+    )
+    jumped = (outcome == SINGULAR) & (np.atleast_1d(summary["min_rcond"]) >= singular_tol) & blown
+    return (outcome == UNRESOLVED) | jumped
+
+
 def dt_classes(stiffness, dt_max: float, safety: float, k_max: int = 12) -> np.ndarray:
     """Step classes for ``dt = "auto"``: k >= 0 per rollout, the step being dt_max / 2**k.
 
@@ -380,6 +518,63 @@ def dt_classes(stiffness, dt_max: float, safety: float, k_max: int = 12) -> np.n
         k = np.ceil(np.log2(dt_max / need))
     k = np.where(np.isfinite(lam) & np.isfinite(k), np.clip(k, 0, k_max), k_max)
     return k.astype(int)
+
+
+def numerics_message(res: Result, safety: float = 0.7, limit: int = 5) -> str | None:
+    """What is numerically wrong with a result, in one line (None: nothing).
+
+    A rollout is numerically unresolved when its outcome is "numerically unresolved", or RK4 met |lambda dt|
+    > 2.78 (summary ``max_lam_dt``) in a rollout that did not diverge first; the step that would resolve it is
+    dt * 2.78 * ``safety`` / |lambda dt|, with the |lambda dt| of the first step beyond the bound
+    (``unresolved_lam_dt``: before the failure spoiled the state, whose blown-up stiffness would suggest an
+    absurdly small step; ``max_lam_dt`` where that is not recorded). A rollout that diverged (its errors blew up
+    before RK4 met a step beyond its bound) or became non-finite without being unresolved is named with when,
+    and said not to be a step-size problem.
+    """
+    s, d = res.summary, res.diagnostics
+    outcome, lam = np.atleast_1d(s["outcome"]), np.atleast_1d(s["max_lam_dt"]).astype(float)
+    first_lam = np.atleast_1d(s.get("unresolved_lam_dt", np.zeros_like(lam))).astype(float)
+    nonfinite = (np.atleast_1d(d.flags) & FLAG_NONFINITE) != 0
+    first_bad = np.atleast_2d(d.first_step)[:, 0]
+    beyond = lam > RK4_STABILITY_BOUND
+    unresolved = (outcome == UNRESOLVED) | (beyond & (outcome != DIVERGED))
+    failed = (nonfinite | beyond) & ~unresolved  # diverged (or went non-finite) by itself
+    if not (unresolved.any() or failed.any()):
+        return None
+    n = len(outcome)
+    batched = res.batch_size is not None
+
+    def who(idx):
+        if not batched:
+            return "the rollout"
+        shown = ", ".join(str(i) for i in idx[:limit]) + (f", ... ({len(idx)} in all)" if len(idx) > limit else "")
+        return f"rollout{'s' if len(idx) > 1 else ''} {shown}"
+
+    parts = []
+    if unresolved.any():
+        idx = np.flatnonzero(unresolved)
+        met = np.where(first_lam[idx] > RK4_STABILITY_BOUND, first_lam[idx], lam[idx])
+        need = res.dt * RK4_STABILITY_BOUND * safety / met
+        shown = zip(idx[:limit], met[:limit], need[:limit], strict=False)
+        each = ", ".join(f"{i}: |lambda dt| {m:.3g}, dt <= {v:.3g} s" for i, m, v in shown)
+        nf = int(np.sum(nonfinite[idx]))
+        parts.append(f"{who(idx)} of {n} numerically unresolved at dt = {res.dt:.4g} s (RK4 met |lambda dt| = "
+                     f"{np.max(met):.3g}, beyond its stability bound {RK4_STABILITY_BOUND})"
+                     + (f", {nf} of them non-finite since" if nf else "")
+                     + (f" [{each}]" if batched else "")
+                     + f"; a step dt <= {np.min(need):.3g} s would resolve "
+                     + ("them" if len(idx) > 1 else "it") + ' (or dt = "auto")')  # fmt: skip
+    only = np.flatnonzero(failed)
+    if len(only):
+
+        def when(i):
+            return f"non-finite from t = {first_bad[i] * res.dt:.4g} s" if nonfinite[i] else "diverged, finite"
+
+        said = ", ".join(f"{i}: {when(i)}" for i in only[:limit]) if batched else when(only[0])
+        parts.append(f"{who(only)} of {n} diverged ({said}; a non-finite state or torque is NaN or inf), the errors "
+                     f"blowing up before RK4 met a step beyond its bound {RK4_STABILITY_BOUND}: the closed loop's "
+                     "answer, not a step-size problem as far as the stiffness estimate tells")  # fmt: skip
+    return "; ".join(parts)
 
 
 def same_values(a, b) -> bool:

@@ -44,6 +44,11 @@ METRICS = {
     "lyapunov_peak_increase": Metric((), "mixed", "largest one-step increase of the Lyapunov function"),
     "lyapunov0": Metric((), "mixed", "Lyapunov function at t = 0"),
     "max_lam_dt": Metric((), "1", "largest |lambda dt| RK4 met (stability bound 2.78)"),
+    "unresolved_lam_dt": Metric(
+        (),
+        "1",
+        "|lambda dt| at the first step beyond RK4's bound 2.78, before it could spoil the state (0: never beyond)",
+    ),
     "outcome": Metric((), "1", "outcome class (jaxmm.outcomes.OUTCOMES)", integer=True),
     "flags": Metric((), "1", "diagnostic flags met (bitmask, jaxmm.outcomes.FLAG_NAMES)", integer=True),
     "peak_tau": Metric(("tau",), "N m or N", "largest |input| applied"),
@@ -91,6 +96,7 @@ class Accumulator:
     lyap_increases: jax.Array  # int32
     lyap_peak_increase: jax.Array  # largest V_{n+1} - V_n seen
     max_lam_dt: jax.Array
+    lam_dt_unresolved: jax.Array  # |lambda dt| at first_unresolved (0: never): the stiffness that broke RK4
     first_unresolved: jax.Array  # int32, first step with |lambda dt| > RK4_STABILITY_BOUND (-1: never)
     first_blowup: jax.Array  # int32, first step with an error > diverge_factor * max(initial error, tol) (-1: never)
 
@@ -102,6 +108,7 @@ def init(n_tau: int, dtype) -> Accumulator:
         last_above=jnp.full(2, -1, jnp.int32), ls=jnp.zeros((5, 2), dtype),
         lyap0=jnp.array(jnp.nan, dtype), lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
         lyap_peak_increase=jnp.array(-jnp.inf, dtype), max_lam_dt=jnp.zeros((), dtype),
+        lam_dt_unresolved=jnp.zeros((), dtype),
         first_unresolved=jnp.array(-1, jnp.int32), first_blowup=jnp.array(-1, jnp.int32),
     )  # fmt: skip
 
@@ -133,6 +140,9 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
         lyap_increases=acc.lyap_increases + increased.astype(jnp.int32),
         lyap_peak_increase=jnp.fmax(acc.lyap_peak_increase, jnp.where(jnp.isfinite(dV), dV, -jnp.inf)),
         max_lam_dt=jnp.fmax(acc.max_lam_dt, info.stiffness * dt),
+        lam_dt_unresolved=jnp.where(
+            (acc.first_unresolved < 0) & unresolved, info.stiffness * dt, acc.lam_dt_unresolved
+        ),
         first_unresolved=first(acc.first_unresolved, unresolved),
         first_blowup=first(acc.first_blowup, blown),
     )
@@ -146,7 +156,9 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     least-squares slope of log error over the tail: the exponential
     convergence rate, 1/s; NaN with fewer than 3 samples above the floor),
     ``lyapunov_increase_fraction`` (of steps), ``lyapunov_peak_increase``,
-    ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``outcome`` (code, see
+    ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``unresolved_lam_dt`` (|lambda dt| at the
+    first step beyond RK4's bound: the step dt * 2.78 * safety / unresolved_lam_dt would have resolved that
+    stiffness; max_lam_dt may be far larger once the state has blown up), ``outcome`` (code, see
     :mod:`jaxmm.outcomes`), plus the diagnostics' fields: the entries of :data:`METRICS`, in order.
     """
     n, s1, s2, sy, sty = (acc.ls[i] for i in range(5))
@@ -188,7 +200,8 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     return dict(
         initial_error=acc.err0, final_error=acc.err_final, peak_error=acc.err_peak, settling_time=settling, rate=rate,
         lyapunov_increase_fraction=acc.lyap_increases.astype(acc.err_final.dtype) / max(n_steps, 1),
-        lyapunov_peak_increase=acc.lyap_peak_increase, lyapunov0=acc.lyap0, max_lam_dt=acc.max_lam_dt, outcome=outcome,
+        lyapunov_peak_increase=acc.lyap_peak_increase, lyapunov0=acc.lyap0, max_lam_dt=acc.max_lam_dt,
+        unresolved_lam_dt=acc.lam_dt_unresolved, outcome=outcome,
         flags=d.flags, peak_tau=d.peak_tau, max_kl_norm=d.max_kl_norm, min_rcond=d.min_rcond,
         min_margin_platform=d.min_margin_platform, min_margin_arm=d.min_margin_arm,
     )  # fmt: skip

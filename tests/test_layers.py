@@ -17,7 +17,7 @@ PKG = Path(__file__).resolve().parents[1] / "jaxmm"
 
 RANKS = {
     "__init__": 0, "errors": 0, "_pytree": 0, "outcomes": 0, "keys": 0, "choices": 0, "linalg": 0, "runtime": 0,
-    "io": 0,
+    "io": 0, "resources": 0,
     "models": 1, "paths": 2, "controllers": 3, "systems": 4,
     "diagnostics": 5.0, "summaries": 5.1, "integrate": 5.2,
     "fastpath": 6, "fields": 7.0, "scenarios": 7.1, "simulate": 7.2,

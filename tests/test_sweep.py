@@ -841,7 +841,8 @@ def _info(scale, n_tau=4):
     one = jnp.array(1.0)
     return StepInfo(tau=jnp.full(n_tau, 5.0) * scale, zeta_r=jnp.zeros(4), margin_platform=one * scale,
                     margin_arm=0.7 * one * scale, rcond=0.04 * one * scale, kl_norm=3.0 * one * scale,
-                    errors=jnp.array([2.0, 0.1]) * scale, lyapunov=one * scale, stiffness=100.0 * one)  # fmt: skip
+                    det=-0.04 * one * scale, errors=jnp.array([2.0, 0.1]) * scale, lyapunov=one * scale,
+                    stiffness=100.0 * one)  # fmt: skip
 
 
 def test_state_blowing_up_in_one_step_is_diverged():

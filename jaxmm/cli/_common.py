@@ -54,6 +54,10 @@ class Context:
         if not self.quiet:
             print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
 
+    def warn(self, msg: str):
+        """A warning on stderr, also with --quiet (it is about the results, not progress)."""
+        print(f"{PROG}: warning: {' '.join(str(msg).split())}", file=sys.stderr, flush=True)
+
     @property
     def log(self):
         """The progress sink handed to the library (None when quiet)."""
@@ -78,17 +82,49 @@ def positive(flag: str, value: float, what: str = "number of seconds"):
 
 
 def check_out_dir(out: Path):
-    """Refuse an --out that cannot become a directory, without creating anything."""
+    """Refuse an --out that cannot become a directory, without leaving anything behind.
+
+    Besides the permission bits, a probe directory is created (and removed) where ``out`` would be made:
+    only that tells a read-only mount or a pseudo-filesystem (``/proc``) apart from a writable directory.
+    """
+    import tempfile
+
     if out.exists():
         if not out.is_dir():
             raise InputError(f"--out {str(out)!r} exists and is not a directory")
         if not os.access(out, os.W_OK | os.X_OK):
             raise InputError(f"--out {str(out)!r}: directory is not writable")
-        return
-    parent = out.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise InputError(f"--out {str(out)!r}: {str(parent)!r} is not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"--out {str(out)!r}: cannot create it inside {str(parent)!r} (not writable)")
+        parent = out
+    else:
+        parent = out.absolute().parent
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir():
+            raise InputError(f"--out {str(out)!r}: {str(parent)!r} is not a directory")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise InputError(f"--out {str(out)!r}: cannot create it inside {str(parent)!r} (not writable)")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".jaxmm-probe-", dir=parent))
+    except OSError as exc:
+        where = "write into it" if parent == out else f"create it inside {str(parent)!r}"
+        raise InputError(f"--out {str(out)!r}: cannot {where} ({exc.strerror or exc})") from None
+
+
+def check_disk(out: Path, need: int, what: str, change: str):
+    """InputError when the filesystem of ``out`` has less than ``need`` bytes free (naming sizes and what to do)."""
+    from ..resources import fmt_bytes, free_disk
+
+    free = free_disk(out)
+    if free is not None and need > free:
+        raise InputError(f"--out {str(out)!r}: {what} needs about {fmt_bytes(need)} of disk, more than the "
+                         f"{fmt_bytes(free)} free there; {change}")  # fmt: skip
+
+
+def dt_value(text: str):
+    """An argparse type: a positive number of seconds or ``auto``."""
+    if text == "auto":
+        return "auto"
+    return number(float)(text)
+
+
+dt_value.__name__ = "dt"

@@ -6,6 +6,14 @@ PNG figures after the paper's Figs. 6-14 (:mod:`jaxmm.report.figures`) and
 ``run.json`` (the inputs, the step plan, what evaluated the right-hand side, the
 diagnostics, the in-scan summary with its outcome class and the versions; written
 last, so its presence marks a complete run). Every file is written atomically.
+
+Nothing is written before the run has computed, and nothing at all for bad input
+(exit 2): unknown keys, non-positive physical parameters, a step count beyond
+int32, a trajectory larger than this machine's memory or free disk. A DIR that
+holds an earlier run (its run.json) is refused unless ``--force``, which removes
+exactly the files that run.json lists (trajectory, figures, run.json) and
+nothing else; a DIR without run.json is used if no file of the new run would
+replace one already there (``--force`` allows that too).
 """
 
 from __future__ import annotations
@@ -15,7 +23,8 @@ import time
 from pathlib import Path
 
 from ..choices import CORIOLIS_FACTORIZATIONS, MODES, SCENARIOS, SYSTEM_DESCRIPTIONS, SYSTEM_KINDS, SYSTEM_NAMES
-from ._common import PROG, add_command, check_out_dir, number, positive
+from ..errors import InputError
+from ._common import PROG, add_command, check_disk, check_out_dir, dt_value, number, positive
 
 TRAJECTORY_FILE = "trajectory.npz"
 RUN_FILE = "run.json"
@@ -51,11 +60,14 @@ def add_parser(sub):
     p.add_argument("--t-final", type=number(float), default=20.0, metavar="T", help="horizon in seconds")
     p.add_argument(
         "--dt",
-        type=number(float),
+        type=dt_value,
         default=1e-3,
         metavar="DT",
-        help="largest RK4 step in seconds; the step used divides the horizon",
+        help="largest RK4 step in seconds (the step used divides the horizon), or auto: the largest "
+        "--dt-max / 2^k that the closed loop's stiffness at the start allows (|lambda dt| <= 0.7 * 2.78), "
+        "halved while the run is numerically unresolved",
     )
+    p.add_argument("--dt-max", type=number(float), default=1e-2, metavar="DT", help="with --dt auto: the largest step")
     p.add_argument(
         "--save-dt", type=number(float), default=0.01, metavar="S", help="interval of the saved trajectory in seconds"
     )
@@ -70,6 +82,11 @@ def add_parser(sub):
         "(same function, tested to 1e-12; 30-100x slower)",
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (created if needed)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an earlier run in DIR: remove the files its run.json lists (and nothing else)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages on stderr")
     p.set_defaults(func=run)
     return p
@@ -166,17 +183,80 @@ def _title(args) -> str:
     return text
 
 
-def run(args, ctx) -> int:
+def earlier_run(out: Path, new_files: list[str], force: bool) -> list[Path]:
+    """What of DIR a new run would replace: the files to remove first (InputError, exit 2, when refused).
+
+    A DIR holding run.json holds an earlier run: refused without ``force``; with it, the files that run.json
+    lists (its trajectory, its figures, run.json itself; plain files directly in DIR) are returned for removal,
+    and nothing else is touched. A DIR without run.json is refused if one of ``new_files`` is already there
+    (a run interrupted before its run.json, or someone else's file), unless ``force``.
+    """
+    import json
+
+    if not out.is_dir():
+        return []
+    run_json = out / RUN_FILE
+    if run_json.exists():
+        try:
+            info = json.loads(run_json.read_text())
+            files = info.get("files", {}) if isinstance(info, dict) else {}
+            listed = [files.get("trajectory"), *files.get("figures", [])] if isinstance(files, dict) else []
+            what = f"a {info.get('system', '?')} {info.get('mode', '?')} run" if isinstance(info, dict) else "a run"
+        except (OSError, ValueError, TypeError, AttributeError):
+            listed, what = [], "a run (its run.json is unreadable)"
+        own = [out / n for n in listed if isinstance(n, str) and n and Path(n).name == n and n not in ("..", ".")]
+        own = [p for p in own if p.is_file() and not p.is_symlink()] + [run_json]
+        if not force:
+            names = ", ".join(p.name for p in own)
+            raise InputError(f"--out {str(out)!r} holds an earlier run ({what}: {names}); pass --force to replace "
+                             "it (removes exactly those files), or choose another directory")  # fmt: skip
+        return own
+    clash = sorted(n for n in new_files if (out / n).exists())
+    if clash and not force:
+        raise InputError(f"--out {str(out)!r} has no run.json but already holds {', '.join(clash)}, which this run "
+                         "would replace; pass --force to replace them, or choose another directory")  # fmt: skip
+    return [out / n for n in clash if (out / n).is_file()]
+
+
+def _sizes(sim, system, sc, out: Path):
+    """Refuse (InputError) a run whose trajectory and signals cannot fit in memory or on the disk of ``out``."""
+    import jax
     import numpy as np
 
+    from ..resources import available_memory, fmt_bytes
+
+    shapes = jax.eval_shape(lambda x: system.signals(x, sc.gains, sc.nominal, sc.task, sim.coriolis), sc.x0)
+    per_save = sum(int(np.prod(v.shape)) for v in jax.tree_util.tree_leaves(shapes))
+    n_saved = sim.n_save + 1
+    signals = n_saved * per_save * 8
+    trajectory = n_saved * (system.n_x + len(system.tau_names)) * 8
+    mem, have = sim.trajectory_bytes(None) + 2 * signals, available_memory()
+    change = "save less often (a larger --save-dt) or shorten --t-final"
+    if have is not None and mem > have:
+        raise InputError(f"{n_saved} saved states x ({system.n_x} state + {len(system.tau_names)} inputs + "
+                         f"{per_save} signal values) x 8 bytes need about {fmt_bytes(mem)} of memory, more than the "
+                         f"{fmt_bytes(have)} available here; {change}")  # fmt: skip
+    check_disk(out, trajectory + signals + (8 << 20), f"the trajectory ({n_saved} saved states) and figures", change)
+
+
+def run(args, ctx) -> int:
+    import warnings
+
+    import numpy as np
+
+    from ..errors import NumericsWarning
     from ..io import json_safe, provenance, write_atomic, write_json_atomic
+    from ..report.figures import figure_names
     from ..scenarios import apply_overrides, scenario
-    from ..simulate import Simulator
+    from ..simulate import Simulator, numerics_message
     from ..systems import get_system
+    from ..systems.theory import THEOREMS, violated
 
     # 1. Validate everything (no computation, nothing written).
     positive("--t-final", args.t_final)
-    positive("--dt", args.dt)
+    if args.dt != "auto":
+        positive("--dt", args.dt)
+    positive("--dt-max", args.dt_max)
     positive("--save-dt", args.save_dt)
     system = get_system(args.system)
     sc = apply_overrides(scenario(system, args.scenario), system, args.set)
@@ -184,6 +264,7 @@ def run(args, ctx) -> int:
         system,
         t_final=args.t_final,
         dt=args.dt,
+        dt_max=args.dt_max,
         mode=args.mode,
         save_dt=args.save_dt,
         coriolis=args.coriolis,
@@ -194,18 +275,30 @@ def run(args, ctx) -> int:
     )
     out = Path(args.out)
     check_out_dir(out)
+    replaced = earlier_run(out, [TRAJECTORY_FILE, RUN_FILE, *figure_names(system.name)], args.force)
+    _sizes(sim, system, sc, out)
+    before = violated(system.name, args.mode, sc.gains)  # K2 is judged after the run, against its Kmax
 
+    step = (f"dt = auto (<= {args.dt_max:g} s, from the stiffness at the start)" if sim.auto else
+            f"{sim.n_steps} RK4 steps of {sim.dt:.6g} s")  # fmt: skip
     ctx.say(
         f"{system.name} ({system.description}), {args.mode} mode, scenario {args.scenario}"
         + (f" with {', '.join(args.set)}" if args.set else "")
-        + f"; {sim.n_steps} RK4 steps of {sim.dt:.6g} s to t = {sim.t_final:g} s, saving every "
-        f"{sim.save_every * sim.dt:.6g} s; Coriolis {args.coriolis}; right-hand side {sim.rhs_kind}"
+        + f"; {step} to t = {sim.t_final:g} s, saving every about {args.save_dt:.6g} s; Coriolis {args.coriolis}; "
+        f"right-hand side {sim.rhs_kind}"
     )
-    out.mkdir(parents=True, exist_ok=True)
+    if before:
+        ctx.warn(f"the gains violate the sufficient conditions of {THEOREMS[system.name]} ({', '.join(before)}): "
+                 "allowed, but its convergence guarantee does not apply")  # fmt: skip
 
     # 2. Compute.
     with ctx.step("rollout", "compiling and running the rollout"):
-        res = sim.run(x0=sc.x0, gains=sc.gains, plant=sc.plant, nominal=sc.nominal, task=sc.task)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericsWarning)  # said below, once, as a warning line and in run.json
+            res = sim.run(x0=sc.x0, gains=sc.gains, plant=sc.plant, nominal=sc.nominal, task=sc.task)
+    numerics = numerics_message(res, sim.dt_safety)
+    if numerics:
+        ctx.warn(numerics)
     with ctx.step("signals", "computing the error signals along the trajectory"):
         signals = sim.signals(res)
         desired_xy = _desired_platform_xy(sc.task.platform_path, signals["s_platform"])
@@ -222,6 +315,9 @@ def run(args, ctx) -> int:
         tau_names=np.array(system.tau_names),
         **signals,
     )
+    out.mkdir(parents=True, exist_ok=True)
+    for p in replaced:  # --force: the earlier run's own files, listed in its run.json (run.json last)
+        p.unlink(missing_ok=True)
     traj_path = out / TRAJECTORY_FILE
     with ctx.step("write_trajectory", f"writing {traj_path}"):
         write_atomic(traj_path, lambda f: np.savez(f, **arrays))
@@ -248,6 +344,10 @@ def run(args, ctx) -> int:
 
     diag = _diagnostics_dict(res, system)
     summ = _summary_dict(res)
+    conditions = violated(system.name, args.mode, sc.gains, diag["max_kl_norm"])
+    if [c for c in conditions if c not in before]:
+        ctx.warn(f"the gains violate the sufficient conditions of {THEOREMS[system.name]} ({', '.join(conditions)}; "
+                 "Kmax from this run): allowed, but its convergence guarantee does not apply")  # fmt: skip
     info = {
         "command": [PROG, *ctx.argv],
         "system": system.name,
@@ -259,10 +359,11 @@ def run(args, ctx) -> int:
         "rhs": res.field_kind,  # what evaluated the right-hand side: "generated (c)", "reference", ...
         "t_final": sim.t_final,
         "dt_requested": args.dt,
+        "dt_max": args.dt_max if sim.auto else None,
         "dt_used": res.dt,
-        "n_steps": sim.n_steps,
+        "n_steps": res.n_steps,
         "save_dt_requested": args.save_dt,
-        "save_interval": sim.save_every * res.dt,
+        "save_interval": res.save_every * res.dt,
         "n_saved": int(res.t.shape[0]),
         "state_names": list(system.state_names),
         "tau_names": list(system.tau_names),
@@ -270,9 +371,12 @@ def run(args, ctx) -> int:
         "gains": json_safe(res.inputs["gains"]),
         "plant": json_safe(res.inputs["plant"]),
         "nominal": json_safe(res.inputs["nominal"]),
+        "conditions_violated": conditions,  # theory.violated: the sufficient conditions the gains violate
+        "warnings": [numerics] if numerics else [],
         "diagnostics": diag,
         "summary": summ,
         "files": {"trajectory": TRAJECTORY_FILE, "figures": [p.name for p in fig_paths]},
+        "replaced": [p.name for p in replaced],
         "timings_s": ctx.timings,
         "versions": provenance(),
     }
@@ -287,4 +391,4 @@ def run(args, ctx) -> int:
     return 0
 
 
-__all__ = ["add_parser", "run", "summary_line"]
+__all__ = ["add_parser", "earlier_run", "run", "summary_line"]

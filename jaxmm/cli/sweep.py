@@ -1,8 +1,11 @@
 """``jaxmm sweep`` (run a sweep file into a result store, then its report), ``jaxmm sweep --merge`` and
 ``jaxmm report``.
 
-``jaxmm sweep --merge DIR`` exits with 1 when chunks are missing (an unfinished sweep, not bad input; the
-message names them and their shards).
+``jaxmm sweep --merge DIR`` exits with 1 when chunks are missing or damaged (an unfinished sweep, not bad
+input; the message names them and their shards). ``--resume`` checks every finished chunk against the
+checksums in its marker and recomputes the damaged ones with the missing ones; ``jaxmm report`` refuses a
+damaged store (exit 2, naming the chunks and arrays). Sizes (step count, store, chunk working set) are
+checked against this machine before anything is computed or written (exit 2).
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..runtime import DEVICES
-from ._common import add_command, error
+from ._common import add_command, check_out_dir, error
 
 
 def add_parser(sub):
@@ -24,7 +27,12 @@ def add_parser(sub):
     )
     p.add_argument("file", type=Path, nargs="?", metavar="FILE.toml", help="sweep specification")
     p.add_argument("--out", type=Path, metavar="DIR", help="output directory (required with FILE.toml)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep in DIR (on any scheduler)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted sweep in DIR (on any scheduler): chunks missing, or whose data does not "
+        "match the checksums in their markers, are computed; the rest are kept",
+    )
     p.add_argument("--no-report", action="store_true", help="do not render the report at the end")
     p.add_argument(
         "--device",
@@ -101,17 +109,32 @@ def run(args, ctx) -> int:
     shard = _check_sweep_args(args)
     if args.merge is not None:
         return _merge(args)
+    from ..studies.sweep.budget import check_budget
+    from ..systems.theory import THEOREMS
+
     spec = load_spec(args.file)  # validates everything before any compute
     if args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out}: exists and is not a directory")
+    check_out_dir(args.out)
     if args.scheduler is None:  # Dask workers choose their device themselves (they may have a GPU the client lacks)
         select_device(args.device)
-    step = f"dt = auto (<= {spec.dt_max:g})" if spec.dt == "auto" else f"dt <= {spec.dt:g}"
+    import jax
+
+    cpu = jax.devices()[0].platform == "cpu"
+    check_budget(spec, args.out, n_parallel=len(jax.devices()) if cpu and args.scheduler is None else 1)
+    step = f"dt = auto (<= {spec.dt_max:g})" if spec.dt == "auto" else f"fixed dt <= {spec.dt:g}"
     where = f" on {args.scheduler}" if args.scheduler else (f", shard {shard[0]}/{shard[1]}" if shard else "")
+    for note in spec.notes:
+        ctx.say(f"note: {note}")
     ctx.say(
         f"sweep {args.file}: {spec.n_runs} rollouts of {spec.system} ({spec.mode}) in {spec.n_chunks} chunks "
         f"of {spec.chunk_size}, {spec.t_final:g} s at {step}{where}"
     )
+    violations = spec.condition_violations()
+    if violations:
+        said = "; ".join(f"{t} in {n} of {spec.n_runs} rollouts" for t, n in violations.items())
+        ctx.say(f"gains outside the sufficient conditions of {THEOREMS[spec.system]} (allowed; each rollout's are "
+                f"stored in conditions_violated): {said}")  # fmt: skip
     try:
         if args.scheduler is not None:
             from ..studies.sweep.dist import ClusterError, run_sweep_dask
@@ -125,6 +148,7 @@ def run(args, ctx) -> int:
                     progress=not ctx.quiet,
                     device=args.device,
                     settings=ctx.settings,
+                    log=ctx.log,
                 )
             except ClusterError as exc:
                 error(exc)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..choices import MODES, SYSTEM_NAMES
 from ..errors import InputError
-from ._common import PROG, add_command, number
+from ._common import PROG, add_command, check_out_dir, dt_value, number
 
 TUNE_FILE = "tune.json"
 OBJECTIVES = ("ise", "ise_torque")  # jaxmm.studies.tune.OBJECTIVES (tests check they agree)
@@ -35,7 +35,14 @@ def add_parser(sub):
     p.add_argument("--iters", type=number(int), default=30, help="optimiser iterations")
     p.add_argument("--lr", type=number(float), default=0.1, help="Adam's step size in log-gain space")
     p.add_argument("--t-final", type=number(float), default=10.0, help="horizon of each rollout, s")
-    p.add_argument("--dt", type=number(float), default=0.01, help="largest RK4 step, s")
+    p.add_argument(
+        "--dt",
+        type=dt_value,
+        default=0.01,
+        help="largest RK4 step, s, or auto: the smallest step class (--dt-max / 2^k) that the stiffness at the "
+        "starts needs at the base gains and at the grid's largest (10x base), one step for the whole study",
+    )
+    p.add_argument("--dt-max", type=number(float), default=0.01, help="with --dt auto: the largest step, s")
     p.add_argument("--n-init", type=number(int), default=4, help="training (and validation) initial states")
     p.add_argument("--spread", type=number(float), default=0.1, help="std of the q perturbation of x0")
     p.add_argument("--seed", type=number(int), default=0, help="seed of the initial states")
@@ -49,8 +56,10 @@ def add_parser(sub):
 def _check_args(args):
     if args.iters <= 0:
         raise InputError(f"--iters must be a positive integer, got {args.iters}")
-    for name in ("lr", "dt", "t_final"):
+    for name in ("lr", "dt", "t_final", "dt_max"):
         val = getattr(args, name)
+        if val == "auto":
+            continue
         if not (math.isfinite(val) and val > 0):
             raise InputError(f"--{name.replace('_', '-')} must be a positive number, got {val}")
     if args.n_init <= 0:
@@ -65,21 +74,32 @@ def _check_args(args):
 
 def run(args, ctx) -> int:
     """Validate, tune, grid, validate, write DIR/tune.json and figures."""
+    import warnings
+
     import jax
     import jax.numpy as jnp
 
+    from ..errors import NumericsWarning
     from ..io import write_json_atomic
     from ..report.studies import tune_figures
-    from ..studies.tune import RolloutObjective, check_keys, grid_search, initial_states, tune, validate
+    from ..studies.tune import RolloutObjective, auto_dt, check_keys, grid_search, initial_states, tune, validate
+    from ..systems import get_system
 
     _check_args(args)
     keys = check_keys(args.system, args.gains.split(","))
+    system = get_system(args.system)
+    dt = args.dt
+    if dt == "auto":
+        starts = [initial_states(system, args.n_init, s, args.spread) for s in (args.seed, args.seed + 1_000_003)]
+        dt = auto_dt(system, keys, jnp.concatenate(starts), mode=args.mode, t_final=args.t_final,
+                     dt_max=args.dt_max, backend=ctx.settings.backend, settings=ctx.settings, log=ctx.log)  # fmt: skip
+        ctx.say(f"--dt auto: dt = {dt:.4g} s (from the stiffness at the starts, base and 10x gains)")
     obj = RolloutObjective(
         args.system,
         keys,
         mode=args.mode,
         t_final=args.t_final,
-        dt=args.dt,
+        dt=dt,
         objective=args.objective,
         tau_max=args.tau_max,
         torque_weight=args.torque_weight,
@@ -88,7 +108,7 @@ def run(args, ctx) -> int:
         log=ctx.log,
     )
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     x_train = initial_states(obj.system, args.n_init, args.seed, args.spread).astype(dtype)
     x_val = initial_states(obj.system, args.n_init, args.seed + 1_000_003, args.spread).astype(dtype)
@@ -98,7 +118,17 @@ def run(args, ctx) -> int:
     grid = grid_search(obj, x_train, n=args.grid)
     ctx.say("validation rollouts ...")
     sets = {"paper": res.initial, "tuned": res.tuned, "grid_best": grid["best"]}
-    table, traces = validate(obj, sets, x_val)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", NumericsWarning)
+        table, traces = validate(obj, sets, x_val)
+    notes = [str(w.message) for w in caught if issubclass(w.category, NumericsWarning)]
+    if res.skipped:
+        notes.insert(0, f"{res.skipped} of {args.iters} tuning iterations met a non-finite objective or gradient "
+                        "(numerically unresolved or diverging rollouts; no step was taken there): a smaller --dt "
+                        "or --dt auto may help")  # fmt: skip
+    for note in notes:
+        ctx.warn(note)
+    out.mkdir(parents=True, exist_ok=True)  # only now: nothing is written for refused input or before the results
     figs = tune_figures(out, res, traces)
     record = dict(
         command=[PROG, *ctx.argv],
@@ -109,8 +139,10 @@ def run(args, ctx) -> int:
         tau_max=obj.tau_max,
         torque_weight=obj.torque_weight,
         t_final=obj.t_final,
+        dt_requested=args.dt,
         dt=obj.dt,
         n_steps=obj.n_steps,
+        warnings=notes,
         rhs=obj.field.kind,
         checkpoint_block=obj.block,
         n_init=args.n_init,

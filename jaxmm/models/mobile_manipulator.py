@@ -14,6 +14,16 @@ from jax.scipy.linalg import block_diag
 from .._pytree import frozen
 from . import platform as _platform
 
+# The parameters that must be positive, and what each is (jaxmm.scenarios refuses an override making one zero or
+# negative, naming its key): masses, inertias, link lengths, the wheel radius and the half track. The offsets d, h,
+# the gear ratios a2, a3 and gravity g may take any finite value.
+POSITIVE_PARAMS = {
+    "m_p": "a mass", "m1": "a mass", "m2": "a mass", "m3": "a mass",
+    "I_p": "an inertia", "I1": "an inertia", "I_w": "an inertia",
+    "l1": "a link length", "l2": "a link length", "l3": "a link length",
+    "r": "the wheel radius", "b": "the half track (half the distance between the wheels)",
+}  # fmt: skip
+
 
 @dataclasses.dataclass(frozen=True)
 class PlatformParams:

@@ -100,6 +100,40 @@ def _overview(ds) -> Table:
     return Table(["item", "value"], rows, "What was swept.")
 
 
+def _step_summary(ds) -> tuple[str, Table | None]:
+    """What step the rollouts ran at, from the Dataset's ``dt``, ``dt_refinements`` and ``outcome``: with
+    dt = "auto", the steps used, how many rollouts were rerun at smaller steps and how many stayed numerically
+    unresolved after the last halving; with a fixed dt, how many it left unresolved."""
+    from ..outcomes import UNRESOLVED
+
+    outcome = np.asarray(ds["outcome"].values).ravel()
+    unresolved = outcome == UNRESOLVED
+    n = outcome.size
+    dt = np.asarray(ds["dt"].values, float).ravel() if "dt" in ds else np.full(n, np.nan)
+    ran = np.isfinite(dt)
+    requested = ds.attrs.get("dt_requested")
+    if str(requested) != "auto":
+        text = (f"Step: fixed, dt = {M.fmt(float(np.nanmax(dt)) if ran.any() else requested)} s for every rollout; "
+                f"{int(unresolved.sum())} of {n} numerically unresolved (RK4 met |lambda dt| beyond 2.78)")  # fmt: skip
+        if unresolved.any():
+            text += '; dt = "auto" (stiffness-aware steps, the default) or a smaller dt would resolve them'
+        return text + ".", None
+    ref = np.asarray(ds["dt_refinements"].values).ravel() if "dt_refinements" in ds else np.zeros(n, int)
+    rerun = ref > 0
+    halvings = int(ref.max()) if ref.size else 0
+    text = (f"Step: dt = \"auto\" (each rollout's from its stiffness at the start, at most "
+            f"{M.fmt(float(ds.attrs.get('dt_max', math.nan)))} s); {int(rerun.sum())} of {n} rollouts were rerun at "
+            f"smaller steps (numerically unresolved along the motion at their first step), and "
+            f"{int((rerun & unresolved).sum())} of those stayed numerically unresolved after the last halving"
+            + (f" ({halvings} halvings at most)" if halvings else "")
+            + (f"; {int(unresolved.sum())} rollouts are numerically unresolved in all" if unresolved.any() else "")
+            + ".")  # fmt: skip
+    steps, counts = np.unique(dt[ran], return_counts=True)
+    rows = [[M.fmt(float(v)), str(int(c)), str(int((rerun & (dt == v)).sum()))]
+            for v, c in zip(steps, counts, strict=True)]  # fmt: skip
+    return text, Table(["RK4 step (s)", "rollouts", "of them rerun"], rows, "Steps the rollouts ran at (dt = auto).")
+
+
 def _json(text) -> dict:
     try:
         out = json.loads(text)
@@ -141,6 +175,10 @@ def build(ds) -> Report:
         ["outcome", "rollouts", "fraction"],
         [[r["name"], str(r["count"]), M.fmt(r["fraction"])] for r in rows] + [["total", str(n_all), M.fmt(1.0)]],
         "Fraction of rollouts per outcome class.")))  # fmt: skip
+    text, table = _step_summary(ds)
+    blocks.append(Block("p", text))
+    if table is not None:
+        blocks.append(Block("table", table))
 
     # Region of attraction
     blocks.append(Block("h2", "Region of attraction"))

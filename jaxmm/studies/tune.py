@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,7 @@ from ..keys import parse_key
 from ..outcomes import outcome_name
 from ..runtime import Settings
 from ..scenarios import get_value, scenario, set_gains
-from ..simulate import Simulator, same_values
+from ..simulate import Simulator, same_values, step_plan
 from ..systems import MODES, get_system
 
 OBJECTIVES = ("ise", "ise_torque")
@@ -110,8 +111,7 @@ class RolloutObjective:
         self.tau_max, self.torque_weight = float(tau_max), float(torque_weight)
         self.error_weights, self.time_weight = tuple(float(w) for w in error_weights), float(time_weight)
         self.t_final = float(t_final)
-        self.n_steps = int(math.ceil(self.t_final / dt - 1e-9))
-        self.dt = self.t_final / self.n_steps
+        self.n_steps, self.dt, _ = step_plan(self.t_final, dt, None)  # InputError beyond int32 steps
         self.block = int(block) if block else _block_len(self.n_steps)
         self.n_blocks = -(-self.n_steps // self.block)
         self.base = base if base is not None else scenario(self.system)
@@ -188,6 +188,30 @@ def initial_states(system, n: int, seed: int, spread: float = 0.1, base=None):
     nq = len(system.q_names)
     xs[:, :nq] += spread * rng.standard_normal((n, nq))
     return jnp.asarray(xs)
+
+
+def auto_dt(system, keys, x0s, *, mode="kinematic", t_final=10.0, dt_max=1e-2, safety=0.7, span=10.0, base=None,
+            rhs="generated", backend="auto", settings=None, log=None) -> float:  # fmt: skip
+    """``jaxmm tune --dt auto``: one step for the whole study, the smallest step class
+    (:func:`jaxmm.simulate.dt_classes`) that the closed loop's stiffness at the starts ``x0s`` (K, n_x) needs,
+    at the base gains and at the grid's corner with every tuned gain at ``span`` times its base value (the
+    stiffest gains the grid search explores; tuning from the base rarely goes further).
+
+    The objective is differentiated through one fixed step, so it cannot change the step per rollout as
+    sweeps do; :func:`validate` warns if a validated gain set is still unresolved at it.
+    """
+    from ..simulate import dt_classes, finest_class
+
+    system = get_system(system)
+    base = base if base is not None else scenario(system)
+    sim = Simulator(system, t_final=t_final, dt=dt_max, mode=mode, rhs=rhs, backend=backend, settings=settings,
+                    log=log)  # fmt: skip
+    corner = set_gains(base.gains, keys, [span * get_value(base, system, k) for k in keys])
+    k = 0
+    for g in (base.gains, corner):
+        lam = sim.stiffness(x0=np.asarray(x0s), gains=g, plant=base.plant, nominal=base.nominal, task=base.task)
+        k = max(k, int(np.max(dt_classes(np.atleast_1d(lam), dt_max, safety))))
+    return dt_max / 2 ** min(k, finest_class(t_final, dt_max))
 
 
 # --- optimisers ------------------------------------------------------------------------------
@@ -270,11 +294,17 @@ def validate(obj: RolloutObjective, gain_sets: dict, x0s, *, save_dt=None):
     """Simulator rollouts of each named gain set (``{name: {key: value}}``) from held-out x0s (K, n_x).
 
     Returns (table, traces): ``table[name]`` holds the objective on x0s and the
-    mean/max final error, settling time and peak torque over the batch (and
-    outcome counts); ``traces[name]`` = (t, errors (K, n_t, 2)).
+    mean/max final error, settling time and peak torque over the batch, outcome
+    counts and ``numerics`` (:func:`jaxmm.simulate.numerics_message`: None, or what is
+    numerically unresolved or non-finite, also warned as a NumericsWarning);
+    ``traces[name]`` = (t, errors (K, n_t, 2)).
     """
+    from ..errors import NumericsWarning
+    from ..simulate import numerics_message
+
     sim = Simulator(obj.system, t_final=obj.t_final, dt=obj.dt, mode=obj.mode, save_dt=save_dt or obj.t_final / 200,
-                    rhs=obj.rhs, backend=obj.backend, settings=obj.settings, log=None)  # fmt: skip
+                    rhs=obj.rhs, backend=obj.backend, settings=obj.settings, log=None,
+                    warn_numerics=False)  # fmt: skip
     sc = obj.base
     f_obj = jax.jit(obj)
 
@@ -300,6 +330,9 @@ def validate(obj: RolloutObjective, gain_sets: dict, x0s, *, save_dt=None):
             settling_time_max=np.max(s["settling_time"], axis=0).tolist(),
             peak_tau_max=np.max(s["peak_tau"], axis=0).tolist(),
             outcomes={outcome_name(c): int(np.sum(codes == c)) for c in np.unique(codes)},
+            numerics=numerics_message(res),
         )  # fmt: skip
+        if table[name]["numerics"]:  # once per gain set, naming it
+            warnings.warn(NumericsWarning(f"{name} gains: {table[name]['numerics']}"), stacklevel=2)
         traces[name] = (res.t, np.asarray(errs(jnp.asarray(res.state), g)))
     return table, traces

@@ -33,7 +33,9 @@ class StepInfo:
     reference velocities; ``margin_platform``, ``margin_arm``: 1 - c l of the
     platform and of the arm's Frenet frame (+inf where the arm has none);
     ``rcond``: reciprocal condition number of K_l (nh,nh) or J (nh,h);
-    ``kl_norm``: spectral norm of K_l (nh,nh) or J (nh,h); ``errors`` (2,):
+    ``kl_norm``: spectral norm of K_l (nh,nh) or J (nh,h); ``det``: the signed
+    determinant of the same matrix (a sign change between two steps is a pass
+    through a singularity that no sample of ``rcond`` need see); ``errors`` (2,):
     path-following error norms of (platform, arm): ||(l, theta~)|| and
     ||xi_m|| (nh,nh) or ||(e_p, e_s)|| (nh,h); ``lyapunov``: the paper's
     Lyapunov function, (34) for (nh,h), (39) for (nh,nh); ``stiffness``: an
@@ -48,6 +50,7 @@ class StepInfo:
     margin_arm: jax.Array
     rcond: jax.Array
     kl_norm: jax.Array
+    det: jax.Array
     errors: jax.Array
     lyapunov: jax.Array
     stiffness: jax.Array

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from .._pytree import frozen, static
 from ..controllers import path_acceleration, samson
+from ..linalg import det
 from ..models.mobile_manipulator import RTRMobileManipulator, RTRParams
 from ..paths import Line, SpatialLine, frenet
 from .base import System, conditioning, platform_rate, quadratic_root_max
@@ -90,7 +91,7 @@ class _NHH(System):
         rcond, norm = conditioning(J)
         e_s = s - task.s_max
         info = dict(
-            margin_platform=fr.margin, margin_arm=jnp.inf + 0.0 * s, rcond=rcond, kl_norm=norm,
+            margin_platform=fr.margin, margin_arm=jnp.inf + 0.0 * s, rcond=rcond, kl_norm=norm, det=det(J),
             errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(e_p @ e_p + e_s**2)]),
             # (34) without its velocity-error term 1/2 E^T Q* E (added by the caller)
             V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * sdot**2

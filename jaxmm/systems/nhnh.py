@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from .._pytree import frozen
 from ..controllers import frenet_arm_control, samson
+from ..linalg import det
 from ..models.mobile_manipulator import PendulumMobileManipulator, PendulumParams
 from ..paths import Circle, Line, frenet
 from .base import System, conditioning, platform_rate
@@ -74,7 +75,7 @@ class _NHNH(System):
         u_r, xi_m, K_l, fa = frenet_arm_control(q[3:7], nominal, task.arm_path, g.Lambda)
         rcond, norm = conditioning(K_l)
         info = dict(
-            margin_platform=fr.margin, margin_arm=fa.margin, rcond=rcond, kl_norm=norm,
+            margin_platform=fr.margin, margin_arm=fa.margin, rcond=rcond, kl_norm=norm, det=det(K_l),
             errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(xi_m @ xi_m)]),
             V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * xi_m @ xi_m,  # (39) less 1/2 E^T Q* E
             kin_rate=jnp.maximum(platform_rate(g), conditioning(g.Lambda)[1]),  # ideal arm: xi_m dot = -Lambda xi_m

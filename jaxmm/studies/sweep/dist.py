@@ -211,7 +211,7 @@ def _compiles(sim, auto_sims) -> int:
 
 # --- the client side ------------------------------------------------------------------------
 def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = False, progress: bool = True,
-                   device: str = "auto", settings: Settings | None = None) -> SweepStore:  # fmt: skip
+                   device: str = "auto", settings: Settings | None = None, log=None) -> SweepStore:  # fmt: skip
     """Run every chunk not yet in the store as a task on the cluster ``scheduler``, then mark it complete.
 
     Same store, markers and resume semantics as :func:`jaxmm.studies.sweep.run.run_sweep`
@@ -224,6 +224,7 @@ def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = F
     from tqdm import tqdm
 
     distributed = _import_distributed()
+    _run.check_budget(spec, out_dir)  # the client's view: the store it will read; workers size their own chunks
     t0 = time.perf_counter()
     x64 = bool(jax.config.jax_enable_x64)
     settings = settings or Settings()
@@ -234,6 +235,7 @@ def run_sweep_dask(spec: SweepSpec, out_dir, scheduler: str, *, resume: bool = F
         sim = _run.make_simulator(spec, settings=settings)
         store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, device=dev,
                                             rhs_kind=sim.rhs_kind)  # fmt: skip
+        _run.repair(store, range(spec.n_chunks), log)
         token = uuid.uuid4().hex
         write_text_atomic(store.dir / TOKEN, token)
         done = store.done()

@@ -8,17 +8,13 @@ import time
 import jax
 import numpy as np
 
-from ...outcomes import UNRESOLVED
 from ...runtime import Settings
-from ...simulate import Simulator, dt_classes
+from ...simulate import AUTO_REFINEMENTS, Simulator, dt_classes, finest_class, needs_smaller_step
 from ...systems.theory import violation_bits
+from .budget import check_budget
 from .shard import shard_chunks
 from .spec import SweepSpec
-from .store import SweepStore
-
-# With dt = "auto", a rollout still unresolved at its class is rerun at the next
-# class (half the step), at most this many times.
-AUTO_REFINEMENTS = 3
+from .store import IncompleteError, SweepStore, corrupt_message, incomplete_message
 
 
 def make_simulator(spec: SweepSpec, dt: float | None = None, settings: Settings | None = None, log=None) -> Simulator:
@@ -28,7 +24,8 @@ def make_simulator(spec: SweepSpec, dt: float | None = None, settings: Settings 
     return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=None,
                      coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
                      frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype,
-                     rhs=spec.rhs, backend=settings.backend, shard=False, settings=settings, log=log)  # fmt: skip
+                     rhs=spec.rhs, backend=settings.backend, shard=False, settings=settings, log=log,
+                     warn_numerics=False)  # fmt: skip
 
 
 def prepare_fields(spec: SweepSpec, sim: Simulator):
@@ -58,6 +55,7 @@ def run_chunk(spec: SweepSpec, sim: Simulator, i: int, auto_sims: dict | None = 
         res = sim.run(**_take(batch, rows))
         out = {k: v[: len(idx)] for k, v in res.summary.items()}
         out["dt"] = np.full(len(idx), sim.dt)
+        out["dt_refinements"] = np.zeros(len(idx), np.int32)
     out["conditions_violated"] = violation_bits(spec.system, spec.mode, batch["gains"], out["max_kl_norm"])
     return out
 
@@ -79,7 +77,11 @@ def _padded_run(sim: Simulator, batch: dict, rows) -> dict:
 def _run_auto(spec: SweepSpec, sim: Simulator, batch: dict, sims: dict) -> dict:
     """dt = "auto": group the chunk's rollouts by the step class their initial stiffness needs,
     run each group at its step, then rerun the ones still numerically unresolved along the
-    motion at half the step (at most AUTO_REFINEMENTS times)."""
+    motion (:func:`jaxmm.simulate.needs_smaller_step`) at half the step (at most
+    :data:`jaxmm.simulate.AUTO_REFINEMENTS` times, the number Simulator uses; each rollout's count is
+    returned as ``dt_refinements``). Steps finer than
+    :func:`~jaxmm.simulate.finest_class` (more than 2**31 - 1 steps) are not used: such a rollout stays
+    unresolved."""
 
     def sim_for(k):
         if k not in sims:
@@ -87,8 +89,10 @@ def _run_auto(spec: SweepSpec, sim: Simulator, batch: dict, sims: dict) -> dict:
         return sims[k]
 
     n = len(batch["x0"])
-    k = dt_classes(sim.stiffness(**batch), spec.dt_max, spec.dt_safety)
+    k_cap = finest_class(spec.t_final, spec.dt_max)
+    k = np.minimum(dt_classes(sim.stiffness(**batch), spec.dt_max, spec.dt_safety), k_cap)
     out, todo = {}, np.arange(n)
+    refinements = np.zeros(n, np.int32)
     for attempt in range(AUTO_REFINEMENTS + 1):
         for kk in np.unique(k[todo]):
             rows = todo[k[todo] == kk]
@@ -96,10 +100,12 @@ def _run_auto(spec: SweepSpec, sim: Simulator, batch: dict, sims: dict) -> dict:
             res["dt"] = np.full(len(rows), sim_for(int(kk)).dt)
             for name, v in res.items():
                 out.setdefault(name, np.empty((n, *v.shape[1:]), v.dtype))[rows] = v
-        todo = np.flatnonzero(out["outcome"] == UNRESOLVED)
+        todo = np.flatnonzero(needs_smaller_step(out, spec.singular_tol) & (k < k_cap))
         if attempt == AUTO_REFINEMENTS or not len(todo):
             break
         k[todo] += 1
+        refinements[todo] += 1
+    out["dt_refinements"] = refinements
     return out
 
 
@@ -168,6 +174,7 @@ def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool 
     """
     from tqdm import tqdm
 
+    check_budget(spec, out_dir, n_parallel=_n_parallel())
     sim = make_simulator(spec, settings=settings, log=log)
     kind = prepare_fields(spec, sim)
     store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, join=shard is not None,
@@ -175,6 +182,7 @@ def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool 
     mine = range(spec.n_chunks) if shard is None else shard_chunks(spec.n_chunks, *shard)
     if shard is not None:
         store.record_shards(shard[1])
+    repair(store, mine, log)
     done = store.done()
     todo = [i for i in mine if i not in done]
     desc = f"{spec.system} {spec.mode}" + (f" shard {shard[0]}/{shard[1]}" if shard else "")
@@ -196,6 +204,22 @@ def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool 
     return store
 
 
+def _n_parallel() -> int:
+    """Chunks this process computes at once (one per CPU host device)."""
+    devices = jax.devices()
+    return len(devices) if devices[0].platform == "cpu" else 1
+
+
+def repair(store: SweepStore, chunks, log=None) -> dict[int, list[str]]:
+    """Verify the finished chunks among ``chunks`` against their markers and withdraw the markers of those that
+    do not match (:meth:`SweepStore.repair`), so the run recomputes exactly them; says so through ``log``."""
+    bad = store.repair(chunks)
+    if bad and log is not None:
+        log(corrupt_message(store, bad, advice=False).replace("does not match", "did not match")
+            + f"; recomputing {len(bad)} chunk{'s' if len(bad) > 1 else ''}")  # fmt: skip
+    return bad
+
+
 def merge_sweep(out_dir) -> SweepStore:
     """Check that every chunk of the sweep in ``out_dir`` is there, then mark it complete.
 
@@ -204,6 +228,10 @@ def merge_sweep(out_dir) -> SweepStore:
     the shards they belong to; merging a complete store changes nothing.
     """
     store = SweepStore.open(out_dir)
+    bad = store.repair()  # every chunk's data against its marker; a damaged chunk counts as missing
+    if bad:
+        raise IncompleteError(corrupt_message(store, bad, advice=False) + "; their markers were withdrawn: "
+                              + incomplete_message(store))  # fmt: skip
     if not store.is_complete():
         store.mark_complete()
     return store

@@ -9,10 +9,11 @@ Format (every key optional unless marked)::
     mode = "dynamic"           # or "kinematic"
     scenario = "paper"
     t_final = 20.0             # seconds
-    dt = 1e-3                  # largest RK4 step, or "auto": per rollout from its stiffness (below)
+    dt = "auto"                # "auto" (the default): per rollout from its stiffness (below), or a fixed
+                               # largest RK4 step in seconds (recorded; for a deliberate fixed step)
     dt_max = 1e-2              # with dt = "auto": the largest step; classes are dt_max / 2^k
     dt_safety = 0.7            # with dt = "auto": aim at |lambda dt| <= dt_safety * 2.78
-    chunk_size = 256           # rollouts per compiled batch
+    chunk_size = 256           # rollouts per compiled batch (clipped, with a note, to the number of runs)
     coriolis = "christoffel"   # or "alternative"
     correction = true          # the dynamic controller adds C_K
     dtype = "float64"          # or "float32"
@@ -41,12 +42,18 @@ Format (every key optional unless marked)::
 
 The runs are the C-order product of the grid axes (in file order) and, last,
 the Monte-Carlo samples. Every problem raises InputError naming the file and
-the key.
+the key; an axis (or box) over a physical parameter that must be positive
+(a mass, inertia, length, the wheel radius or half track) is refused if any of
+its values is not. Axis values are materialised on first use
+(:attr:`Axis.values`), so a huge axis is refused by the size checks
+(:mod:`jaxmm.studies.sweep.budget`) before it costs memory.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 import tomllib
 from pathlib import Path
@@ -56,6 +63,7 @@ import numpy as np
 
 from ...errors import InputError
 from ...fields import RHS_CHOICES
+from ...keys import parse_key
 from ...models.lagrange import CORIOLIS_FACTORIZATIONS
 from ...scenarios import SCENARIOS, Scenario, apply_overrides, get_value, scenario
 from ...simulate import stack
@@ -72,12 +80,35 @@ SAMPLE_DIM = "sample"
 
 @dataclasses.dataclass(frozen=True)
 class Axis:
-    """One grid axis: ``values`` are the coordinates (factors when ``relative``)."""
+    """One grid axis: ``values`` are the coordinates (factors when ``relative``).
+
+    ``source`` is what the file gave: (lo, hi, n) for ``lin``/``log``, the list for ``values``; the values are
+    computed from it on first use (``size`` and ``bounds`` need no array).
+    """
 
     key: str
-    values: np.ndarray
+    source: tuple
     scale: str  # "lin", "log" or "list"
     relative: bool = False
+
+    @property
+    def size(self) -> int:
+        return int(self.source[2]) if self.scale in ("lin", "log") else len(self.source)
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """(smallest, largest) value (factors when relative)."""
+        vals = self.source[:2] if self.scale in ("lin", "log") and self.size > 1 else (
+            self.source[:1] if self.scale in ("lin", "log") else self.source)  # fmt: skip
+        return float(min(vals)), float(max(vals))
+
+    @functools.cached_property
+    def values(self) -> np.ndarray:
+        if self.scale == "lin":
+            return np.linspace(*self.source[:2], self.source[2])
+        if self.scale == "log":
+            return np.geomspace(*self.source[:2], self.source[2])
+        return np.array(self.source, dtype=float)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +134,7 @@ class SweepSpec:
     mode: str = "dynamic"
     scenario: str = "paper"
     t_final: float = 20.0
-    dt: float | str = 1e-3  # seconds, or "auto"
+    dt: float | str = "auto"  # "auto", or a fixed largest step in seconds
     dt_max: float = 1e-2
     dt_safety: float = 0.7
     chunk_size: int = 256
@@ -120,6 +151,7 @@ class SweepSpec:
     description: str = ""
     text: str = ""
     path: str | None = None
+    notes: tuple = ()  # what validation adjusted and the user should hear (a clipped chunk_size)
 
     # --- layout of the runs ------------------------------------------------------
     @property
@@ -128,7 +160,7 @@ class SweepSpec:
 
     @property
     def shape(self) -> tuple[int, ...]:
-        return tuple(len(a.values) for a in self.axes) + ((self.montecarlo.samples,) if self.montecarlo else ())
+        return tuple(a.size for a in self.axes) + ((self.montecarlo.samples,) if self.montecarlo else ())
 
     @property
     def n_runs(self) -> int:
@@ -187,6 +219,36 @@ class SweepSpec:
             plant=stack([s.plant for s in scs]), nominal=stack([s.nominal for s in scs]), task=base.task,
         )  # fmt: skip
 
+    def condition_violations(self, limit: int = 1024) -> dict[str, int] | None:
+        """The sufficient gain conditions (:mod:`jaxmm.systems.theory`) the sweep's gains violate, before any run:
+        condition text -> number of rollouts violating it (only the violated ones).
+
+        Counted over the grid of the gain axes (the other axes multiply the count); a gain swept by the
+        Monte-Carlo box counts a grid point as violating if a corner of the box does (an upper bound). K2 >
+        Kmax^2/2 needs each rollout's own Kmax, known only after it ran (the store's ``conditions_violated``),
+        so it is not judged here. None when the gain grid has more than ``limit`` points (not enumerated).
+        """
+        from ...systems.theory import violated
+
+        base = self.baseline()
+        axes = [a for a in self.axes if parse_key(a.key).group == "gains"]
+        box = {k: v for k, v in (self.montecarlo.box.items() if self.montecarlo else ()) if k.startswith("gains.")}
+        n_grid = math.prod(a.size for a in axes)
+        if n_grid * 2 ** len(box) > limit:
+            return None
+        scales = [self._baseline_value(base, a.key) if a.relative else 1.0 for a in axes]
+        corners = [dict(zip(box, c, strict=True)) for c in itertools.product(*box.values())]
+        counts: dict[str, int] = {}
+        for point in itertools.product(*(a.values for a in axes)):
+            grid = {a.key: float(v) * f for a, v, f in zip(axes, point, scales, strict=True)}
+            texts = set()
+            for corner in corners:
+                gains = apply_overrides(base, self.system, {**grid, **corner}).gains
+                texts.update(violated(self.system, self.mode, gains))
+            for t in texts:
+                counts[t] = counts.get(t, 0) + self.n_runs // n_grid
+        return counts
+
     def _where(self) -> str:
         return f"{self.path}: " if self.path else ""
 
@@ -236,7 +298,7 @@ def _axis(where, i, tbl) -> Axis:
     if kind == "values":
         if not isinstance(spec, list) or not spec:
             _err(where, f"{name}: values must be a non-empty list of numbers, got {spec!r}")
-        vals = np.array([_number(where, f"{name} values", v) for v in spec], dtype=float)
+        source = tuple(float(_number(where, f"{name} values", v)) for v in spec)
         scale = "list"
     else:
         if not isinstance(spec, list) or len(spec) != 3:
@@ -248,17 +310,13 @@ def _axis(where, i, tbl) -> Axis:
             _err(where, f"{name}: empty range, {kind} asks for {n} values")
         if n > 1 and lo == hi:
             _err(where, f"{name}: empty range, lo == hi == {lo} with {n} values")
-        if kind == "log":
-            if lo <= 0 or hi <= 0:
-                _err(where, f"{name}: log range needs positive bounds, got [{lo}, {hi}]")
-            vals = np.geomspace(lo, hi, n)
-        else:
-            vals = np.linspace(lo, hi, n)
-        scale = kind
+        if kind == "log" and (lo <= 0 or hi <= 0):
+            _err(where, f"{name}: log range needs positive bounds, got [{lo}, {hi}]")
+        source, scale = (float(lo), float(hi), int(n)), kind
     rel = tbl.get("relative", False)
     if not isinstance(rel, bool):
         _err(where, f"{name}: relative must be true or false, got {rel!r}")
-    return Axis(key=key, values=vals, scale=scale, relative=rel)
+    return Axis(key=key, source=source, scale=scale, relative=rel)
 
 
 def parse_spec(text: str, path: str | None = None) -> SweepSpec:
@@ -364,13 +422,21 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
     if not keys:
         _err(where, "nothing to sweep: give at least one [[axis]] or a [montecarlo] box")
 
+    n_runs = math.prod(a.size for a in axes) * (kw["montecarlo"].samples if mc is not None else 1)
+    chunk = kw.get("chunk_size", SweepSpec.chunk_size)
+    if chunk > n_runs:  # a chunk is padded to chunk_size: larger than the sweep would only compute padding
+        kw["chunk_size"] = n_runs
+        kw["notes"] = (f"[sweep] chunk_size = {chunk} is more than the sweep's {n_runs} rollouts: clipped to "
+                       f"{n_runs} (one chunk)",)  # fmt: skip
     spec = SweepSpec(description=str(doc.get("description", "")), text=text, path=path, **kw)
     _validate_keys(spec, where)
     return spec
 
 
 def _validate_keys(spec: SweepSpec, where: str):
-    """Every key must exist for the system: try it on the baseline (no compute)."""
+    """Every key must exist for the system, and every value it takes must be allowed (a positive mass, ...):
+    try the smallest and the largest value of each axis and box on the baseline (no compute, no array of
+    values: the checked constraints are bounds, so the extremes decide)."""
     system = get_system(spec.system)
     try:
         base = apply_overrides(scenario(system, spec.scenario), system, spec.fixed)
@@ -378,15 +444,16 @@ def _validate_keys(spec: SweepSpec, where: str):
         _err(where, f"[set] {exc}")
     for a in spec.axes:
         try:
-            apply_overrides(base, system, {a.key: float(a.values[0])})
-            if a.relative:
-                spec._baseline_value(base, a.key)
+            scale = spec._baseline_value(base, a.key) if a.relative else 1.0
+            for v in a.bounds:
+                apply_overrides(base, system, {a.key: v * scale})
         except InputError as exc:
             _err(where, f"[[axis]] {a.key!r}: {exc}")
     if spec.montecarlo:
-        for k, (lo, _) in spec.montecarlo.box.items():
+        for k, bounds in spec.montecarlo.box.items():
             try:
-                apply_overrides(base, system, {k: lo})
+                for v in bounds:
+                    apply_overrides(base, system, {k: v})
             except InputError as exc:
                 _err(where, f"[montecarlo.box] {k!r}: {exc}")
 

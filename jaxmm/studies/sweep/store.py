@@ -12,21 +12,42 @@ A chunk whose write was interrupted has no marker and is recomputed on
 ``--resume``; a store without ``COMPLETE`` is never read as complete.
 :func:`open_results` reshapes the flat runs to the sweep's dimensions.
 
+**Integrity.** A chunk's marker is a small JSON file holding, besides the runs it
+covers, the SHA-256 of each array's slice as written (dtype, shape and bytes).
+Whatever reads the store checks the data against them (:meth:`SweepStore.verify`):
+:func:`open_results` (hence ``jaxmm report``) refuses a store whose data does not
+match, naming the arrays and chunks (a chunk file deleted, truncated or altered
+after its marker was written; a chunk file zarr cannot decode), and ``jaxmm sweep
+--resume`` recomputes exactly those chunks (:meth:`SweepStore.repair`), so the
+repaired store is bit for bit the one an untouched run writes. Markers of an
+older jaxmm (the text ``START STOP``) carry no checksums and are taken on trust.
+
 Several processes may write one store at once (Dask workers, job-array
 shards): each chunk is one zarr chunk of every array (the zarr chunking is
 the sweep's ``chunk_size``), so the writers of different chunks touch
 different files, and only metadata written at creation is shared. Creation
 itself is all-or-nothing: the skeleton is built in a sibling directory and
 renamed onto DIR, so of several processes creating one store at once exactly
-one succeeds and the others find its finished skeleton.
+one succeeds and the others find its finished skeleton (a job-array shard then
+joins it; any other run is refused like any existing store). The sibling is
+named ``.NAME.creating-PID@HOST-XXXX``: one left behind by a killed creation is
+removed by the next creation in that parent directory once its process is gone
+(same host) or it is older than :data:`STALE_CREATING_S`.
+
+The arrays are created without writing (or allocating) their data: unwritten
+runs read as the fill values, NaN for floats and -1 for integer codes
+(:data:`jaxmm.outcomes.NO_OUTCOME`).
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import shutil
+import socket
+import time
 import uuid
 from pathlib import Path
 
@@ -35,7 +56,7 @@ import numpy as np
 from ...errors import InputError
 from ...io import provenance
 from ...io import write_text_atomic as atomic_write
-from ...outcomes import OUTCOMES, flag_attrs, outcome_attrs
+from ...outcomes import NO_OUTCOME, OUTCOMES, flag_attrs, outcome_attrs
 from ...summaries import METRICS, SUBSYSTEMS
 from ...systems import get_system
 from ...systems.theory import bit_texts
@@ -54,9 +75,29 @@ RUN_DIM = "run"
 # attributes). Everything the report reads is here or in the attributes.
 VARIABLES = {name: (m.dims, m.integer, dict(units=m.units, long_name=m.long_name)) for name, m in METRICS.items()}
 VARIABLES["dt"] = ((), False, dict(units="s", long_name="RK4 step the rollout ran at"))
+VARIABLES["dt_refinements"] = (
+    (),
+    True,
+    dict(
+        units="1",
+        long_name="times the rollout was rerun at half its "
+        "step because it was numerically unresolved (dt = auto; 0 otherwise)",
+    ),
+)
 VARIABLES["conditions_violated"] = ((), True, dict(units="1", long_name="sufficient gain conditions violated "
                                                    "(bitmask; K2 against the run's own sup ||K_l||)"))  # fmt: skip
 METRIC_DIMS = {name: v[0] for name, v in VARIABLES.items()}
+# A ".NAME.creating-*" sibling older than this is a killed creation's leftover whatever its owner (seconds).
+STALE_CREATING_S = 600.0
+CREATING = ".{name}.creating-"
+
+
+def _digest(a: np.ndarray) -> str:
+    """SHA-256 of an array's dtype, shape and bytes (C order): what a marker records per array."""
+    a = np.ascontiguousarray(a)
+    h = hashlib.sha256(f"{a.dtype.str} {a.shape}\n".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
 
 
 class SweepStore:
@@ -76,15 +117,18 @@ class SweepStore:
 
         An existing store of the same spec is reopened with ``resume`` (its
         finished chunks are kept) or ``join`` (a job-array shard joining the
-        store another shard created); without either it is refused, as is a
-        store of another spec. ``device`` describes where the chunks are
-        computed, for the provenance (default: this process's device); ``rhs_kind`` what
+        store another shard created); without either it is refused, and a store
+        of another spec is always refused. A run that loses the race to create
+        the store against another process is refused the same way, unless it
+        joins. ``device`` describes where the chunks are computed, for the
+        provenance (default: this process's device); ``rhs_kind`` what
         evaluates the right-hand side (``Simulator.rhs_kind``).
         """
         out = Path(out_dir)
         if out.exists() and not out.is_dir():
             raise InputError(f"--out {out}: exists and is not a directory")
         no_sweep = f"--out {out}: exists, is not empty and holds no sweep; choose an empty or new directory"
+        raced = False
         if not (out / SPEC).exists():
             if out.exists() and any(out.iterdir()):
                 raise InputError(no_sweep)
@@ -92,11 +136,14 @@ class SweepStore:
                 return cls(out, spec, rhs_kind)
             if not (out / SPEC).exists():  # lost the race, to something that is not a sweep
                 raise InputError(no_sweep)
-            join = True  # lost the race to another process creating this same store (shards starting together)
-        if not (resume or join):
-            raise InputError(f"--out {out}: already holds a sweep; pass --resume to continue it, or choose another")
+            raced = True  # another process created a store here at the same moment
         if (out / SPEC).read_text() != spec.text:
-            raise InputError(f"--out {out}: holds a different sweep (its spec.toml differs from {spec.path})")
+            raise InputError(f"--out {out}: holds a different sweep (its spec.toml differs from "
+                             f"{spec.path or 'this spec'}); choose another directory")  # fmt: skip
+        if not (resume or join):
+            how = "was just created by another process running the same sweep" if raced else "already holds this sweep"
+            raise InputError(f"--out {out}: {how}; pass --resume to continue it (or --shard I/N to run as a "
+                             "job-array shard), or choose another directory")  # fmt: skip
         store = cls(out, spec, rhs_kind)
         if not store.zarr_path.exists():
             store._init_zarr(dt_used, device)
@@ -109,9 +156,13 @@ class SweepStore:
         Returns False when another process got there first (``out`` no longer
         empty). Where the rename cannot be done (``out`` a mount point, say),
         the skeleton is built in place, spec.toml last: safe for one process.
+        Stale siblings of killed creations are removed first (:func:`clean_stale_creating`).
         """
-        out.absolute().parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.absolute().parent / f".{out.name}.creating-{uuid.uuid4().hex[:12]}"
+        parent = out.absolute().parent
+        parent.mkdir(parents=True, exist_ok=True)
+        clean_stale_creating(out)
+        prefix = CREATING.format(name=out.name)
+        tmp = parent / f"{prefix}{os.getpid()}@{socket.gethostname()}-{uuid.uuid4().hex[:8]}"
         try:
             cls._build(tmp, spec, dt_used, device, rhs_kind)
             os.rename(tmp, out)  # atomic; replaces an empty directory, fails on a non-empty one
@@ -141,22 +192,37 @@ class SweepStore:
             raise InputError(f"{out}: no sweep here (no {SPEC}); run `jaxmm sweep FILE.toml --out {out}` first")
         return cls(out, parse_spec((out / SPEC).read_text(), str(out / SPEC)))
 
+    def _stored_dtype(self, name: str) -> np.dtype:
+        return np.dtype(np.int32) if VARIABLES[name][1] else np.dtype(self.spec.dtype)
+
+    def _trailing_shape(self, name: str) -> tuple[int, ...]:
+        sizes = {"subsystem": len(SUBSYSTEMS), "tau": len(get_system(self.spec.system).tau_names)}
+        return tuple(sizes[d] for d in VARIABLES[name][0])
+
     def _init_zarr(self, dt_used: float, device: str | None = None):
+        """Create the arrays (metadata only: no data is written or allocated, whatever the run count).
+
+        xarray writes the variables with no runs (dimension names, attributes, the zarr chunking of the
+        sweep, fill values NaN and -1), then zarr resizes them to the run count: a metadata change.
+        """
         import xarray as xr
+        import zarr
 
         system = get_system(self.spec.system)
-        n, dtype = self.spec.n_runs, np.dtype(self.spec.dtype)
-        sizes = {"subsystem": len(SUBSYSTEMS), "tau": len(system.tau_names)}
-        data = {}
+        data, enc = {}, {}
         for name, (trailing, integer, attrs) in VARIABLES.items():
-            kind = np.int32 if integer else dtype
-            fill = -1 if integer else np.nan
-            data[name] = ((RUN_DIM, *trailing), np.full((n, *[sizes[d] for d in trailing]), fill, kind),
+            shape = self._trailing_shape(name)
+            data[name] = ((RUN_DIM, *trailing), np.zeros((0, *shape), self._stored_dtype(name)),
                           dict(attrs, **_flag_attrs(name, system.name)))  # fmt: skip
+            enc[name] = {"chunks": (self.spec.chunk_size, *shape)}
+            if integer:
+                enc[name]["fill_value"] = NO_OUTCOME  # unwritten runs read -1 (no outcome), not 0 (converged)
         ds = xr.Dataset(data)  # label coordinates (subsystem, tau names) are added by open_results
         ds.attrs.update(self.attrs(dt_used, device))
-        enc = {k: {"chunks": (self.spec.chunk_size, *ds[k].shape[1:])} for k in ds.data_vars}
         ds.to_zarr(self.zarr_path, mode="w", encoding=enc, consolidated=False)
+        group = zarr.open_group(self.zarr_path, mode="r+", use_consolidated=False)
+        for name in VARIABLES:
+            group[name].resize((self.spec.n_runs, *self._trailing_shape(name)))
 
     def attrs(self, dt_used: float, device: str | None = None) -> dict:
         s = self.spec
@@ -164,7 +230,7 @@ class SweepStore:
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
-            rhs=self.rhs_kind or s.rhs,
+            rhs=self.rhs_kind or s.rhs, dt_max=s.dt_max, dt_safety=s.dt_safety,
             summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance(device)),
         )  # fmt: skip
 
@@ -173,14 +239,108 @@ class SweepStore:
         d = self.dir / CHUNKS
         return {int(p.name) for p in d.iterdir() if p.name.isdigit()} if d.is_dir() else set()
 
+    def marker_path(self, i: int) -> Path:
+        return self.dir / CHUNKS / f"{i:06d}"
+
     def write_chunk(self, i: int, metrics: dict):
-        """Write chunk ``i``'s metrics (arrays with a leading run axis), then its marker."""
+        """Write chunk ``i``'s metrics (arrays with a leading run axis; exactly the store's variables), then its
+        marker with the checksum of each array as written (cast to the stored dtype)."""
         import xarray as xr
 
         sl = self.spec.chunk_slice(i)
-        data = {k: ((RUN_DIM, *METRIC_DIMS.get(k, ())), np.asarray(v)) for k, v in metrics.items()}
-        xr.Dataset(data).to_zarr(self.zarr_path, region={RUN_DIM: sl}, consolidated=False)
-        atomic_write(self.dir / CHUNKS / f"{i:06d}", f"{sl.start} {sl.stop}\n")
+        if set(metrics) != set(VARIABLES):
+            raise ValueError(f"chunk {i}: metrics {sorted(metrics)} are not the store's variables {sorted(VARIABLES)}")
+        arrays = {}
+        for k, v in metrics.items():
+            a = np.ascontiguousarray(np.asarray(v).astype(self._stored_dtype(k), copy=False))
+            if a.shape != (sl.stop - sl.start, *self._trailing_shape(k)):
+                raise ValueError(f"chunk {i}: {k} has shape {a.shape}, expected ({sl.stop - sl.start}, ...)")
+            arrays[k] = a
+        data = {k: ((RUN_DIM, *METRIC_DIMS[k]), a) for k, a in arrays.items()}
+        try:
+            xr.Dataset(data).to_zarr(self.zarr_path, region={RUN_DIM: sl}, consolidated=False)
+        except OSError as exc:
+            if exc.filename:
+                raise
+            raise OSError(exc.errno, exc.strerror or str(exc), str(self.zarr_path)) from exc
+        marker = dict(runs=[sl.start, sl.stop], sha256={k: _digest(a) for k, a in arrays.items()})
+        atomic_write(self.marker_path(i), json.dumps(marker) + "\n")
+
+    def checksums(self, i: int) -> dict[str, str] | None:
+        """The checksums chunk ``i``'s marker records (None: no marker, or an older marker without them)."""
+        try:
+            text = self.marker_path(i).read_text()
+        except OSError:
+            return None
+        try:
+            doc = json.loads(text)
+        except ValueError:
+            return None  # an older jaxmm's "START STOP" marker: taken on trust
+        return doc.get("sha256") if isinstance(doc, dict) else None
+
+    def read(self, chunks=None, *, verify: bool = True) -> tuple[dict[str, np.ndarray], dict[int, list[str]]]:
+        """The store's arrays (flat over runs) and, with ``verify``, the problems found: chunk -> list of
+        "NAME (what is wrong)" for each chunk with a marker (or those of ``chunks``) whose data does not match
+        the checksums in its marker or cannot be read. Runs of chunks without a marker read as fill values
+        (NaN, -1), never as whatever a killed write left."""
+        import zarr
+
+        done = self.done()
+        check = sorted(done if chunks is None else set(chunks) & done)
+        problems: dict[int, list[str]] = {}
+        out = {}
+        try:
+            group = zarr.open_group(self.zarr_path, mode="r", use_consolidated=False)
+        except Exception as exc:
+            raise InputError(f"{self.dir}: the result store {self.zarr_path} cannot be opened ({exc})") from None
+        sums = {i: self.checksums(i) for i in check} if verify else {}
+        for name in VARIABLES:
+            shape, dtype = (self.spec.n_runs, *self._trailing_shape(name)), self._stored_dtype(name)
+            full = np.full(shape, NO_OUTCOME if VARIABLES[name][1] else np.nan, dtype)
+            try:
+                arr = group[name]
+            except Exception as exc:
+                for i in check:
+                    problems.setdefault(i, []).append(f"{name} (array missing: {_why(exc)})")
+                out[name] = full
+                continue
+            try:
+                whole = arr[:]  # one read; chunk by chunk only to find what failed
+            except Exception:
+                whole = None
+            for i in sorted(done):
+                sl = self.spec.chunk_slice(i)
+                try:
+                    part = whole[sl] if whole is not None else arr[sl]
+                except Exception as exc:
+                    if i in sums:
+                        problems.setdefault(i, []).append(f"{name} (cannot be read: {_why(exc)})")
+                    continue
+                full[sl] = part
+                want = (sums.get(i) or {}).get(name) if i in sums else None
+                if i in sums and sums[i] is not None and (want is None or _digest(part) != want):
+                    problems.setdefault(i, []).append(
+                        f"{name} (data differs from its marker's checksum: a chunk file missing or altered)"
+                    )
+            out[name] = full
+        return out, problems
+
+    def verify(self, chunks=None) -> dict[int, list[str]]:
+        """Chunk -> problems, for the finished chunks (or those of ``chunks``) whose data does not match their
+        markers (see :meth:`read`); empty when all match."""
+        return self.read(chunks)[1]
+
+    def repair(self, chunks=None) -> dict[int, list[str]]:
+        """Verify the finished chunks (or those of ``chunks``) and withdraw the marker of each that does not
+        match (and ``COMPLETE``), so that the run recomputes exactly those; returns what was wrong."""
+        if not (self.done() if chunks is None else set(chunks) & self.done()):
+            return {}
+        bad = self.verify(chunks)
+        if bad:
+            (self.dir / COMPLETE).unlink(missing_ok=True)
+            for i in bad:
+                self.marker_path(i).unlink(missing_ok=True)
+        return bad
 
     def missing(self) -> list[int]:
         """The chunks without a marker, ascending."""
@@ -214,6 +374,65 @@ class SweepStore:
 
     def is_complete(self) -> bool:
         return (self.dir / COMPLETE).exists()
+
+
+def _why(exc: BaseException) -> str:
+    """An exception in a few words on one line (zarr's and numcodecs' decoding errors name no array)."""
+    text = " ".join(str(exc).split()) or "no message"
+    return f"{type(exc).__name__}: {text[:160]}"
+
+
+def clean_stale_creating(out) -> list[Path]:
+    """Remove the ``.NAME.creating-*`` siblings of ``out`` that killed creations left: those whose process
+    (recorded in the name, on this host) is gone, and any older than :data:`STALE_CREATING_S`. Returns them."""
+    out = Path(out)
+    parent, prefix = out.absolute().parent, CREATING.format(name=out.name)
+    removed = []
+    try:
+        siblings = [p for p in parent.iterdir() if p.name.startswith(prefix)]
+    except OSError:
+        return removed
+    host = socket.gethostname()
+    for p in siblings:
+        owner = p.name[len(prefix) :].rsplit("-", 1)[0]
+        pid, _, where = owner.partition("@")
+        gone = where == host and pid.isdigit() and not _alive(int(pid))
+        try:
+            old = time.time() - p.lstat().st_mtime > STALE_CREATING_S
+        except OSError:
+            continue
+        if gone or old:
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class CorruptError(InputError):
+    """A store whose data does not match its chunk markers (``open_results`` and ``jaxmm report`` refuse it)."""
+
+
+def corrupt_message(store: SweepStore, problems: dict[int, list[str]], limit: int = 6, advice: bool = True) -> str:
+    """One line naming the damaged chunks and arrays, and (``advice``) the command that recomputes them."""
+    spec, parts = store.spec, []
+    for i in sorted(problems)[:limit]:
+        sl = spec.chunk_slice(i)
+        parts.append(f"chunk {i} (runs {sl.start}-{sl.stop - 1}): " + ", ".join(problems[i]))
+    more = f"; ... ({len(problems)} chunks in all)" if len(problems) > limit else ""
+    file = spec.path or store.dir / SPEC  # the store's own spec.toml resumes it (the same text)
+    head = f"{store.dir}: the result store does not match its chunk markers: {'; '.join(parts)}{more}"
+    return head + (f"; recompute those chunks with `jaxmm sweep {file} --out {store.dir} --resume`" if advice else "")
 
 
 class IncompleteError(InputError):
@@ -259,8 +478,11 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
     factors where the axis is relative); Monte-Carlo runs form a "sample"
     dimension with the sampled keys as coordinates along it; error metrics have
     a "subsystem" dimension (platform, arm) and peak_tau a "tau" dimension.
-    Raises InputError when the directory holds no sweep, is incomplete (unless
-    ``allow_incomplete``), or its store cannot be read.
+    Every chunk with a marker is checked against the checksums the marker
+    records (:meth:`SweepStore.read`): a store whose data does not match raises
+    :class:`CorruptError` naming the chunks and arrays. Raises InputError when the
+    directory holds no sweep, is incomplete (unless ``allow_incomplete``; the
+    unfinished runs then read NaN and outcome -1), or its store cannot be read.
     """
     import xarray as xr
 
@@ -270,17 +492,21 @@ def open_results(out_dir, *, allow_incomplete: bool = False):
     if not store.is_complete() and not allow_incomplete:
         raise IncompleteError(incomplete_message(store))
     try:
-        flat = xr.open_zarr(store.zarr_path, consolidated=False).load()
+        flat = xr.open_zarr(store.zarr_path, consolidated=False)  # metadata and attributes; data from store.read
     except Exception as exc:
-        raise InputError(f"{out}: the result store {store.zarr_path} cannot be read ({exc})") from None
+        raise InputError(f"{out}: the result store {store.zarr_path} cannot be read ({_why(exc)})") from None
     missing = [k for k in _metric_names() if k not in flat]
     if missing or flat.sizes.get(RUN_DIM) != spec.n_runs:
         raise InputError(f"{out}: the result store is corrupt (missing {missing or 'runs'})")
+    arrays, problems = store.read()
+    if problems:
+        raise CorruptError(corrupt_message(store, problems))
     dims, shape = spec.dims, spec.shape
     data = {}
     for k in flat.data_vars:
         v = flat[k]
-        data[k] = ((*dims, *v.dims[1:]), v.values.reshape(*shape, *v.shape[1:]), dict(v.attrs))
+        values = arrays[k] if k in arrays else v.values
+        data[k] = ((*dims, *v.dims[1:]), values.reshape(*shape, *v.shape[1:]), dict(v.attrs))
     coords = dict(spec.coords(), subsystem=list(SUBSYSTEMS), tau=list(get_system(spec.system).tau_names))
     samples = spec.samples()
     for key, vals in samples.items():
