@@ -44,7 +44,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as exc:
-        raise _naming(exc, path) from exc
+        raise naming(exc, path) from exc
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
@@ -56,12 +56,12 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         if isinstance(exc, OSError) and not exc.filename:
-            raise _naming(exc, path) from exc
+            raise naming(exc, path) from exc
         raise
     return path
 
 
-def _naming(exc: OSError, path) -> OSError:
+def naming(exc: OSError, path) -> OSError:
     """``exc`` with ``path`` as its file name (the same errno and message), unless it names one already."""
     if exc.filename:
         return exc

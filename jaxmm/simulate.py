@@ -558,12 +558,17 @@ def numerics_message(res: Result, safety: float = 0.7, limit: int = 5) -> str | 
         shown = zip(idx[:limit], met[:limit], need[:limit], strict=False)
         each = ", ".join(f"{i}: |lambda dt| {m:.3g}, dt <= {v:.3g} s" for i, m, v in shown)
         nf = int(np.sum(nonfinite[idx]))
+        them = "them" if len(idx) > 1 else "it"
+        became = f"; {nf} of them became non-finite after it" if batched else "; it became non-finite after it"
+        t_final = res.n_steps * res.dt if res.n_steps else math.inf
+        if t_final / np.min(need) > MAX_STEPS:  # a singular or blown-up state: no step resolves that stiffness
+            advice = (f"; no usable step resolves {them} (dt <= {np.min(need):.3g} s would take more than "
+                      f"{MAX_STEPS} steps): the stiffness is unbounded there, a singularity or a blow-up")  # fmt: skip
+        else:
+            advice = f'; a step dt <= {np.min(need):.3g} s would resolve {them} (or dt = "auto")'
         parts.append(f"{who(idx)} of {n} numerically unresolved at dt = {res.dt:.4g} s (RK4 met |lambda dt| = "
                      f"{np.max(met):.3g}, beyond its stability bound {RK4_STABILITY_BOUND})"
-                     + (f", {nf} of them non-finite since" if nf else "")
-                     + (f" [{each}]" if batched else "")
-                     + f"; a step dt <= {np.min(need):.3g} s would resolve "
-                     + ("them" if len(idx) > 1 else "it") + ' (or dt = "auto")')  # fmt: skip
+                     + (became if nf else "") + (f" [{each}]" if batched else "") + advice)  # fmt: skip
     only = np.flatnonzero(failed)
     if len(only):
 
@@ -571,9 +576,9 @@ def numerics_message(res: Result, safety: float = 0.7, limit: int = 5) -> str | 
             return f"non-finite from t = {first_bad[i] * res.dt:.4g} s" if nonfinite[i] else "diverged, finite"
 
         said = ", ".join(f"{i}: {when(i)}" for i in only[:limit]) if batched else when(only[0])
-        parts.append(f"{who(only)} of {n} diverged ({said}; a non-finite state or torque is NaN or inf), the errors "
-                     f"blowing up before RK4 met a step beyond its bound {RK4_STABILITY_BOUND}: the closed loop's "
-                     "answer, not a step-size problem as far as the stiffness estimate tells")  # fmt: skip
+        parts.append(f"{who(only)} of {n} blew up ({said}; non-finite: a state or torque NaN or inf) before RK4 "
+                     f"met a step beyond its bound {RK4_STABILITY_BOUND}: the closed loop's answer, not a step-size "
+                     "problem as far as the stiffness estimate tells")  # fmt: skip
     return "; ".join(parts)
 
 

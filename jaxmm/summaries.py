@@ -173,13 +173,17 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
         acc.err_final > cfg.diverge_factor * jnp.maximum(acc.err0, cfg.tol)
     )
     # The class is the cause met first: the earliest flag decides (a momentary
-    # pass near a J singularity that still converges stays "converged").
+    # pass near a J singularity that still converges stays "converged"; one met
+    # only after the errors blew up does not count).
     fs = d.first_step
     big = jnp.iinfo(jnp.int32).max
     first = lambda bit: jnp.where(fs[bit] >= 0, fs[bit], big)  # noqa: E731
     t_nonfinite = first(0)
     t_frenet = jnp.minimum(first(1), first(2))
-    t_singular = jnp.where(converged, big, first(3))
+    t_blow = jnp.where(acc.first_blowup >= 0, acc.first_blowup, big)
+    # A singularity met after the errors blew up is a consequence, not the cause: a state thrown about by a
+    # divergence passes through det K_l = 0 (or det J = 0) on the way (seen between steps, diagnostics.update).
+    t_singular = jnp.where(converged | (t_blow < first(3)), big, first(3))
     earliest = jnp.minimum(jnp.minimum(t_nonfinite, t_frenet), t_singular)
     flagged_outcome = jnp.where(
         t_singular == earliest, SINGULAR, jnp.where(t_frenet == earliest, LEFT_FRENET, DIVERGED)
@@ -188,7 +192,6 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     # still sane: a genuine divergence drives the stiffness estimate up too, but
     # only after the errors have blown up (or the state has gone non-finite).
     t_unres = jnp.where(acc.first_unresolved >= 0, acc.first_unresolved, big)
-    t_blow = jnp.where(acc.first_blowup >= 0, acc.first_blowup, big)
     unresolved = (t_unres < big) & (t_unres <= jnp.minimum(t_blow, earliest))
     outcome = jnp.where(
         unresolved,

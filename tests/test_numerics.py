@@ -85,7 +85,7 @@ def test_non_finite_rollout_is_named_with_its_time():
     t_bad = res.diagnostics.first_step[0] * res.dt
     msg = str(rec[0].message)
     assert res.summary["outcome"] == jaxmm.outcomes.DIVERGED
-    assert "the rollout of 1 diverged (non-finite from" in msg and f"t = {t_bad:.4g} s" in msg, msg
+    assert "the rollout of 1 blew up (non-finite from" in msg and f"t = {t_bad:.4g} s" in msg, msg
     assert "not a step-size problem" in msg and "dt <=" not in msg
 
 
@@ -249,3 +249,26 @@ def test_tune_validation_warns_about_an_unresolved_gain_set():
 
 def test_numerics_message_is_none_for_a_clean_result(paper_nhh):
     assert numerics_message(paper_nhh) is None
+
+
+# --- the README's Python example -------------------------------------------------------------------------
+@pytest.mark.slow
+def test_readme_python_example_is_resolved():
+    """The README's example, on a short horizon and without the reference run: no NumericsWarning, every rollout
+    resolved, and the batch step it prints is the one its stiffest rollout (K2 = 1000) needs."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    code = readme.split("## Python API", 1)[1].split("```python", 1)[1].split("```", 1)[0]
+    code = "\n".join(ln for ln in code.splitlines() if 'rhs="reference"' not in ln and "use_host_devices" not in ln)
+    code = code.replace("t_final=20.0", "t_final=0.05").replace("print(", "_print(")
+    printed = []
+    env = {"_print": lambda *a: printed.append(a)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NumericsWarning)
+        exec(compile(code, "README.md", "exec"), env)
+    batch = env["batch"]
+    assert np.all(batch.summary["max_lam_dt"] <= RK4_STABILITY_BOUND)
+    lam = env["sim"].stiffness(gains=env["gains"]).max()
+    assert lam * batch.dt <= SAFETY * RK4_STABILITY_BOUND < 2 * lam * batch.dt
+    assert f"({batch.dt:.3g})" in readme.split("print(batch.dt)", 1)[1].splitlines()[0]

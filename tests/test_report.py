@@ -445,3 +445,53 @@ def test_violated_conditions_names_each_broken_sufficient_condition():
     unknown = np.array([np.nan, np.nan])  # Kmax unknown: K2 not judged
     assert violation_bits("nhnh", "dynamic", both, unknown)[1] == 0b0111
     assert violation_bits("nhnh", "kinematic", both, np.array([3.3, 3.3]))[1] == 0b0101
+
+
+# --- the step the rollouts ran at ------------------------------------------------------------------------
+def _step_paragraph(ds):
+    rep = R.build(ds)
+    texts = [b.content for b in rep.blocks if b.kind == "p" and str(b.content).startswith("Step:")]
+    assert len(texts) == 1
+    return texts[0], rep
+
+
+def test_report_counts_reruns_and_the_unresolved_after_the_last_halving():
+    ds = synth({"gains.K2": ([1.0, 10.0, 100.0, 1000.0], "log"), "gains.k3": ([0.5, 1.0], "lin")})
+    ds.attrs.update(dt_requested="auto", dt_max=1e-3)
+    ref = np.array([[0, 0], [0, 1], [1, 2], [3, 3]], np.int32)
+    ds["dt_refinements"] = (("gains.K2", "gains.k3"), ref)
+    ds["dt"] = (("gains.K2", "gains.k3"), 1e-3 / 2.0 ** (ref + np.array([[0], [0], [1], [2]])))
+    outcome = np.zeros((4, 2), np.int32)
+    outcome[3] = 5  # K2 = 1000: still numerically unresolved after 3 halvings
+    outcome[0, 1] = 5  # ... and one that was never rerun (a fixed class: not counted as "after halving")
+    ds["outcome"] = (("gains.K2", "gains.k3"), outcome)
+    text, rep = _step_paragraph(ds)
+    rerun = int((ref > 0).sum())  # 5, counted by hand: [0,1], [1,0], [1,1], [3,0], [3,1]
+    assert f"{rerun} of 8 rollouts were rerun at smaller steps" in text
+    assert "2 of those stayed numerically unresolved after the last halving (3 halvings at most)" in text
+    assert "3 rollouts are numerically unresolved in all" in text
+    table = next(b.content for b in rep.blocks if b.kind == "table" and b.content.header[0] == "RK4 step (s)")
+    assert sum(int(r[1]) for r in table.rows) == 8 and sum(int(r[2]) for r in table.rows) == rerun
+
+
+def test_report_says_a_fixed_step_and_what_it_left_unresolved():
+    ds = synth({"gains.K2": ([1.0, 10.0, 100.0], "log")})
+    ds.attrs.update(dt_requested=1e-3)
+    ds["dt"] = (("gains.K2",), np.full(3, 1e-3))
+    ds["outcome"] = (("gains.K2",), np.array([0, 0, 5], np.int32))
+    text, _ = _step_paragraph(ds)
+    assert text.startswith("Step: fixed, dt = 0.001 s") and "1 of 3 numerically unresolved" in text
+    assert 'dt = "auto"' in text
+
+
+def test_real_report_step_paragraph_agrees_with_the_store(real_report):
+    from jaxmm.studies.sweep.store import open_results
+
+    out, _ = real_report
+    ds = open_results(out)
+    assert ds.attrs["dt_requested"] == "auto"  # the default
+    text, _ = _step_paragraph(ds)
+    rerun = int((ds["dt_refinements"].values > 0).sum())
+    assert f"{rerun} of 8 rollouts were rerun" in text
+    md = (out / "report" / "report.md").read_text()
+    assert text in md

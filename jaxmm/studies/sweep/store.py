@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
-from ...io import provenance
+from ...io import naming, provenance
 from ...io import write_text_atomic as atomic_write
 from ...outcomes import NO_OUTCOME, OUTCOMES, flag_attrs, outcome_attrs
 from ...summaries import METRICS, SUBSYSTEMS
@@ -219,10 +219,13 @@ class SweepStore:
                 enc[name]["fill_value"] = NO_OUTCOME  # unwritten runs read -1 (no outcome), not 0 (converged)
         ds = xr.Dataset(data)  # label coordinates (subsystem, tau names) are added by open_results
         ds.attrs.update(self.attrs(dt_used, device))
-        ds.to_zarr(self.zarr_path, mode="w", encoding=enc, consolidated=False)
-        group = zarr.open_group(self.zarr_path, mode="r+", use_consolidated=False)
-        for name in VARIABLES:
-            group[name].resize((self.spec.n_runs, *self._trailing_shape(name)))
+        try:
+            ds.to_zarr(self.zarr_path, mode="w", encoding=enc, consolidated=False)
+            group = zarr.open_group(self.zarr_path, mode="r+", use_consolidated=False)
+            for name in VARIABLES:
+                group[name].resize((self.spec.n_runs, *self._trailing_shape(name)))
+        except OSError as exc:  # a full disk names no file: name the store
+            raise naming(exc, self.zarr_path) from exc
 
     def attrs(self, dt_used: float, device: str | None = None) -> dict:
         s = self.spec
@@ -259,10 +262,8 @@ class SweepStore:
         data = {k: ((RUN_DIM, *METRIC_DIMS[k]), a) for k, a in arrays.items()}
         try:
             xr.Dataset(data).to_zarr(self.zarr_path, region={RUN_DIM: sl}, consolidated=False)
-        except OSError as exc:
-            if exc.filename:
-                raise
-            raise OSError(exc.errno, exc.strerror or str(exc), str(self.zarr_path)) from exc
+        except OSError as exc:  # a full disk names no file: name the store
+            raise naming(exc, self.zarr_path) from exc
         marker = dict(runs=[sl.start, sl.stop], sha256={k: _digest(a) for k, a in arrays.items()})
         atomic_write(self.marker_path(i), json.dumps(marker) + "\n")
 
