@@ -1,12 +1,13 @@
 """The ``jaxmm`` command line: the only place that parses arguments and reads the environment.
 
-    jaxmm simulate --system {nhh,nhnh} [--scenario paper] [--mode dynamic|kinematic] [--t-final T] [--dt DT]
-                   [--save-dt S] [--coriolis christoffel|alternative] [--set KEY=VALUE ...] [--reference] --out DIR
+    jaxmm simulate --system {nhh,nhnh} [--scenario paper] [--mode dynamic|kinematic] [--t-final T]
+                   [--dt DT|auto] [--dt-max DT] [--save-dt S] [--coriolis christoffel|alternative]
+                   [--set KEY=VALUE ...] [--reference] [--force] --out DIR
     jaxmm sweep FILE.toml --out DIR [--resume] [--no-report] [--device auto|cpu|gpu]
                 [--scheduler local:N|ADDRESS | --shard I/N]     (see jaxmm.studies.sweep.dist and .shard)
     jaxmm sweep --merge DIR [--no-report]
     jaxmm report DIR
-    jaxmm tune --system S --gains gains.k3,... --out DIR      (see jaxmm.studies.tune)
+    jaxmm tune --system S --gains gains.k3,... [--dt DT|auto] --out DIR      (see jaxmm.studies.tune)
     jaxmm conditions --system S [--conditions k3,K1,...] --out DIR   (see jaxmm.studies.conditions)
 
 Before running a command (never for ``--help``, which imports no JAX), :func:`main`
