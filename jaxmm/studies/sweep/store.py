@@ -239,19 +239,21 @@ class SweepStore:
             data[name] = ((RUN_DIM, *trailing), np.zeros((0, *shape), self._stored_dtype(name)),
                           dict(attrs, **_flag_attrs(name, system.name)))  # fmt: skip
             enc[name] = {"chunks": (self.spec.chunk_size, *shape)}
-            if coords:
-                enc[name]["coordinates"] = " ".join(coords)
             if integer:
                 enc[name]["fill_value"] = NO_OUTCOME  # unwritten runs read -1 (no outcome), not 0 (converged)
-        ds = xr.Dataset(data)  # label coordinates (subsystem, tau) come from open_results
+        # the coordinates too start with no runs (xarray records them in the variables' `coordinates` attribute)
+        empty = {k: (d, np.zeros((0,), np.asarray(v).dtype), a) for k, (d, v, a) in coords.items()}
+        enc.update({k: {"chunks": (self.spec.chunk_size,)} for k in coords})
+        ds = xr.Dataset(data, coords=empty)  # label coordinates (subsystem, tau) come from open_results
         ds.attrs.update(self.attrs(dt_used, device))
         try:
             ds.to_zarr(self.zarr_path, mode="w", encoding=enc, consolidated=False)
             group = zarr.open_group(self.zarr_path, mode="r+", use_consolidated=False)
             for name in VARIABLES:
                 group[name].resize((self.spec.n_runs, *self._trailing_shape(name)))
-            if coords:
-                xr.Dataset(coords).to_zarr(self.zarr_path, mode="a", consolidated=False)
+            for name, (_, values, _) in coords.items():  # small: one number per run
+                group[name].resize((self.spec.n_runs,))
+                group[name][:] = np.asarray(values)
         except OSError as exc:  # a full disk names no file: name the store
             raise naming(exc, self.zarr_path) from exc
 
