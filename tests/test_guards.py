@@ -142,8 +142,16 @@ def test_store_is_created_without_allocating_its_runs(tmp_path, monkeypatch):
     assert ds.sizes["run"] == 10**7
     assert int(ds["outcome"][12345]) == -1 and np.isnan(float(ds["max_lam_dt"][777]))
     assert ds["outcome"].dtype == np.int32
-    size = sum(p.stat().st_size for p in (tmp_path / "big").rglob("*") if p.is_file())
-    assert size < 200_000, f"{size} bytes written for an empty store"
+    root = tmp_path / "big" / "results.zarr"
+    coords = {k for k in ds.coords if ds[k].dims == ("run",)}
+    assert coords == {"gains_K2"}
+    for name in ds.data_vars:  # the per-run variables: metadata only, no chunk written
+        files = [p.relative_to(root / name) for p in (root / name).rglob("*") if p.is_file()]
+        assert [str(f) for f in files] == ["zarr.json"], f"{name}: {files[:5]}"
+    # the coordinates are data (one swept value per run): at most their raw size, in a few files
+    files = [p for p in (root / "gains_K2").rglob("*") if p.is_file()]
+    assert len(files) <= 24 and sum(p.stat().st_size for p in files) <= 8 * 10**7 + 10**5
+    np.testing.assert_allclose(ds["gains_K2"][[0, 777, 10**7 - 1]], [1.0, 1.0 + 777 / (10**7 - 1), 2.0], rtol=1e-15)
 
 
 def test_chunk_size_above_the_run_count_is_clipped_with_a_note(tmp_path, monkeypatch):

@@ -243,7 +243,10 @@ class SweepStore:
                 enc[name]["fill_value"] = NO_OUTCOME  # unwritten runs read -1 (no outcome), not 0 (converged)
         # the coordinates too start with no runs (xarray records them in the variables' `coordinates` attribute)
         empty = {k: (d, np.zeros((0,), np.asarray(v).dtype), a) for k, (d, v, a) in coords.items()}
-        enc.update({k: {"chunks": (self.spec.chunk_size,)} for k in coords})
+        # Written once, read whole: chunks of 2^19 runs (4 MB), not the sweep's chunk_size (10^7 runs at 256 would
+        # be 39 000 files per coordinate).
+        coord_chunk = max(1, min(self.spec.n_runs, max(self.spec.chunk_size, 2**19)))
+        enc.update({k: {"chunks": (coord_chunk,)} for k in coords})
         ds = xr.Dataset(data, coords=empty)  # label coordinates (subsystem, tau) come from open_results
         ds.attrs.update(self.attrs(dt_used, device))
         try:
