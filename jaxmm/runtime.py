@@ -189,3 +189,15 @@ def persistent_compilation_cache(settings: Settings):
         return
     jax.config.update("jax_compilation_cache_dir", settings.xla_cache or str(settings.cache_dir / "xla"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def standard_dtype_promotion():
+    """A context in which JAX's standard (implicit) dtype promotion applies, whatever the process chose.
+
+    For third-party numerics that mix integer widths internally (optax's L-BFGS indexes its memory with an
+    int32 counter against int64 ranges), so that they also run where strict promotion is on (the tests).
+    Scoped: the setting is restored on exit.
+    """
+    import jax
+
+    return jax.numpy_dtype_promotion("standard")

@@ -85,6 +85,11 @@ def _suptitle(fig, text: str, view: TrajectoryView):
     fig.suptitle(f"{text}\n{view.title}" if view.title else text, fontsize=11)
 
 
+def _runs(views) -> list[tuple[str | None, TrajectoryView]]:
+    """One view, or several to overlay: a sequence of (label, view) pairs (the first one's title is used)."""
+    return [(None, views)] if isinstance(views, TrajectoryView) else list(views)
+
+
 def _time_series(ax, t, y, ylabel, *, label=None, color=None):
     ax.axhline(0.0, color="0.6", lw=0.8, zorder=0)
     ax.plot(t, y, lw=1.4, label=label, color=color)
@@ -94,19 +99,28 @@ def _time_series(ax, t, y, ylabel, *, label=None, color=None):
     ax.set_xlim(t[0], t[-1])
 
 
-def _error_stack(view: TrajectoryView, rows, text):
+def _series(ax, runs, y_of, ylabel):
+    """One time series per run on ``ax`` (colour per run, a legend when there are several)."""
+    for j, (label, view) in enumerate(runs):
+        _time_series(ax, view.t, y_of(view), ylabel, label=label, color=f"C{j}" if len(runs) > 1 else None)
+    if len(runs) > 1:
+        ax.legend(loc="best", fontsize=8)
+
+
+def _error_stack(views, rows, text):
     """One figure of stacked error time series: rows = [(signal name, y label, panel title)]."""
+    runs = _runs(views)
     fig, axes = _new(len(rows))
     for ax, (name, ylabel, title) in zip(axes, rows, strict=True):
-        _time_series(ax, view.t, view.signals[name], ylabel)
+        _series(ax, runs, lambda v, name=name: v.signals[name], ylabel)
         ax.set_title(title, fontsize=10)
     axes[-1].set_xlabel("t [s]")
-    _suptitle(fig, text, view)
+    _suptitle(fig, text, runs[0][1])
     return fig
 
 
 # --- the figures ----------------------------------------------------------------------
-def ee_errors(view: TrajectoryView):
+def ee_errors(view):
     """(nh,h) end-effector errors e = k(q_r) - Pi(s), arm base frame (paper Figs. 6-8)."""
     rows = [
         ("e_x", r"$e_x$ [m]", "x coordinate (cf. paper Fig. 6)"),
@@ -116,7 +130,7 @@ def ee_errors(view: TrajectoryView):
     return _error_stack(view, rows, r"RTR end-effector error $k(q_r) - \Pi(s)$ (arm base frame)")
 
 
-def tip_errors(view: TrajectoryView):
+def tip_errors(view):
     """(nh,nh) tip position minus its projection on the arm path, X_b Z_b plane (paper Figs. 12-13)."""
     rows = [
         ("e_x", r"$e_x$ [m]", "x coordinate (cf. paper Fig. 12)"),
@@ -125,7 +139,7 @@ def tip_errors(view: TrajectoryView):
     return _error_stack(view, rows, r"3-pendulum tip error $p - \Pi(s_m)$ ($X_b Z_b$ plane)")
 
 
-def arm_frenet_errors(view: TrajectoryView):
+def arm_frenet_errors(view):
     """(nh,nh) the arm's Frenet errors xi_m = (l_m, th~_m) (paper Fig. 14 and the distance error)."""
     rows = [
         ("l_m", r"$l_m$ [m]", r"distance error $l_m$"),
@@ -134,64 +148,81 @@ def arm_frenet_errors(view: TrajectoryView):
     return _error_stack(view, rows, r"3-pendulum Frenet errors $\xi_m = (l_m, \tilde\theta_m)$")
 
 
-def platform_xy(view: TrajectoryView):
+def platform_xy(view):
     """Platform XY path against the desired line (paper Fig. 9)."""
+    runs = _runs(view)
+    first = runs[0][1]
     fig, (ax,) = _new(1, height=4.8)
-    x, y = view.column("x"), view.column("y")
-    d = np.asarray(view.desired_xy)
+    d = np.asarray(first.desired_xy)
     ax.plot(d[:, 0], d[:, 1], "--", color="0.35", lw=1.2, label="desired path")
-    ax.plot(x, y, lw=1.6, color="C0", label="platform (point M)")
-    ax.plot(x[:1], y[:1], "o", color="C2", label=f"start, t = {view.t[0]:g} s")
-    ax.plot(x[-1:], y[-1:], "s", color="C3", label=f"end, t = {view.t[-1]:g} s")
+    for j, (label, v) in enumerate(runs):
+        x, y = v.column("x"), v.column("y")
+        ax.plot(x, y, lw=1.6, color=f"C{j}", label="platform (point M)" if label is None else f"{label}: point M")
+        ax.plot(x[-1:], y[-1:], "s", color=f"C{j}", label=f"end, t = {v.t[-1]:g} s" if label is None else None)
+    x, y = first.column("x"), first.column("y")
+    ax.plot(x[:1], y[:1], "o", color="C2" if len(runs) == 1 else "k", label=f"start, t = {first.t[0]:g} s")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=9)
-    _suptitle(fig, "Mobile platform path, XY plot (cf. paper Fig. 9)", view)
+    _suptitle(fig, "Mobile platform path, XY plot (cf. paper Fig. 9)", first)
     return fig
 
 
-def platform_l(view: TrajectoryView):
+def platform_l(view):
     """Platform distance error l(t) (paper Fig. 10)."""
+    runs = _runs(view)
     fig, (ax,) = _new(1)
-    _time_series(ax, view.t, view.signals["l"], "$l$ [m]")
+    _series(ax, runs, lambda v: v.signals["l"], "$l$ [m]")
     ax.set_xlabel("t [s]")
-    _suptitle(fig, "Mobile platform distance error $l$ (cf. paper Fig. 10)", view)
+    _suptitle(fig, "Mobile platform distance error $l$ (cf. paper Fig. 10)", runs[0][1])
     return fig
 
 
-def platform_theta(view: TrajectoryView):
+def platform_theta(view):
     """Platform orientation error th~(t) (paper Fig. 11)."""
+    runs = _runs(view)
     fig, (ax,) = _new(1)
-    _time_series(ax, view.t, view.signals["theta_err"], r"$\tilde\theta$ [rad]")
+    _series(ax, runs, lambda v: v.signals["theta_err"], r"$\tilde\theta$ [rad]")
     ax.set_xlabel("t [s]")
-    _suptitle(fig, r"Mobile platform orientation error $\tilde\theta$ (cf. paper Fig. 11)", view)
+    _suptitle(fig, r"Mobile platform orientation error $\tilde\theta$ (cf. paper Fig. 11)", runs[0][1])
     return fig
 
 
-def torques(view: TrajectoryView):
-    """Applied inputs: the two wheel torques on one axes, then one axes per arm input."""
-    names = list(view.tau_names)
+def torques(view):
+    """Applied inputs: the two wheel torques on one axes, then one axes per arm input (several runs: one colour
+    per run, the left wheel dashed)."""
+    runs = _runs(view)
+    first = runs[0][1]
+    names = list(first.tau_names)
     wheels = [n for n in names if n in ("tau_R", "tau_L")]
     groups = ([wheels] if wheels else []) + [[n] for n in names if n not in wheels]
     fig, axes = _new(len(groups))
+    many = len(runs) > 1
     for ax, group in zip(axes, groups, strict=True):
-        for k, name in enumerate(group):
-            label = TAU_LABELS.get(name, name)
-            _time_series(ax, view.t, view.tau[:, names.index(name)], None, label=label, color=f"C{k}")
+        for j, (run_label, v) in enumerate(runs):
+            for k, name in enumerate(group):
+                label = TAU_LABELS.get(name, name)
+                if many:
+                    label = f"{run_label}: {label}" if len(group) > 1 else run_label
+                _time_series(ax, v.t, v.tau[:, names.index(name)], None, label=label,
+                             color=f"C{j}" if many else f"C{k}")  # fmt: skip
+                if many and k:
+                    ax.lines[-1].set_linestyle("--")
         unit = TAU_UNITS.get(group[0], "N m")
         ax.set_ylabel(f"{', '.join(TAU_LABELS.get(n, n) for n in group)} [{unit}]")
+        if len(group) > 1 or many:
+            ax.legend(loc="best", fontsize=8 if many else 9)
         if len(group) > 1:
-            ax.legend(loc="best", fontsize=9)
-            ax.set_title("wheel torques", fontsize=10)
+            ax.set_title("wheel torques" + (" (left wheel dashed)" if many else ""), fontsize=10)
         else:
             ax.set_title(f"arm input {TAU_LABELS.get(group[0], group[0])}", fontsize=10)
     axes[-1].set_xlabel("t [s]")
     text = "Applied inputs"
-    if view.mode == "kinematic":
+    if first.mode == "kinematic":
         text += " (kinematic mode: velocities imposed, no torques computed)"
-    _suptitle(fig, text, view)
+    _suptitle(fig, text, first)
     return fig
 
 
@@ -211,9 +242,20 @@ def simulate_figures(view: TrajectoryView) -> dict:
     return {name: _MAKERS[name](view) for name in figure_names(view.system)}
 
 
+def compare_figures(views, names=None) -> dict:
+    """The same panels with several runs overlaid: ``views`` = [(label, TrajectoryView)] (one system; the
+    first view's title goes into every figure's title); ``names``: which figures (default all of
+    :func:`figure_names`). Returns {file name: Figure}."""
+    runs = list(views)
+    if not runs:
+        raise ValueError("compare_figures needs at least one (label, view) pair")
+    system = runs[0][1].system
+    return {name: _MAKERS[name](runs) for name in (names or figure_names(system))}
+
+
 def save_png(fig, path):
     """Write ``fig`` as PNG to ``path`` atomically (see :func:`jaxmm.io.write_atomic`)."""
     return write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=DPI))
 
 
-__all__ = ["FIGURES", "TrajectoryView", "figure_names", "simulate_figures", "save_png"]
+__all__ = ["FIGURES", "TrajectoryView", "compare_figures", "figure_names", "simulate_figures", "save_png"]

@@ -49,7 +49,7 @@ class Table:
 
 @dataclasses.dataclass
 class Block:
-    kind: str  # "h2", "p", "figure", "table", "pre", "list"
+    kind: str  # "h2", "p", "figure", "table", "pre" (TOML), "list" (of strings)
     content: object
     number: int = 0  # figure number
 
@@ -367,6 +367,8 @@ def to_markdown(rep: Report) -> str:
         elif b.kind == "pre":
             f = _fence(b.content)
             out += [f + "toml", b.content.rstrip("\n"), f, ""]
+        elif b.kind == "list":
+            out += [f"- {_md_text(item)}" for item in b.content] + [""]
     out += ["---", "", "**Provenance.** " + "; ".join(f"{k}: {_md_text(v)}" for k, v in rep.footer), ""]
     return "\n".join(out)
 
@@ -418,6 +420,8 @@ def to_html(rep: Report, png: dict) -> str:
                 out.append(f'<p class="caption">{e(t.caption)}</p>')
         elif b.kind == "pre":
             out.append(f"<pre><code>{e(b.content)}</code></pre>")
+        elif b.kind == "list":
+            out += ["<ul>"] + [f"<li>{e(str(item))}</li>" for item in b.content] + ["</ul>"]
     out += ["<footer>", "<h2>Provenance</h2>", "<table>", "<tbody>"]
     out += [f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in rep.footer]
     out += ["</tbody>", "</table>", "</footer>", "</body>", "</html>", ""]

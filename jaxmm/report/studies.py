@@ -1,5 +1,5 @@
-"""Figures and tables of the studies: condition studies (:mod:`jaxmm.studies.conditions`) and tuning runs
-(:mod:`jaxmm.studies.tune`). Drawn from their result objects; nothing here computes a rollout."""
+"""Figures and tables of the condition studies (:mod:`jaxmm.studies.conditions`), drawn from their result objects;
+nothing here computes a rollout. The tuning report is :mod:`jaxmm.report.tuning`."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -101,33 +100,3 @@ def conditions_markdown(system: str, theorem: str, results) -> str:
             "Lambda, K2). "
             "Lyapunov increases: per gain value, the fraction of rollouts whose Lyapunov function increased at "
             "some step.\n\n" + conditions_table(results))  # fmt: skip
-
-
-# --- tuning -------------------------------------------------------------------------------------------
-def tune_figures(out: Path, res, traces: dict) -> list[Path]:
-    """The objective history and the validation error traces of a tuning run (PNG files in ``out``)."""
-    paths = []
-    fig = _figure(figsize=(6, 4), layout="constrained")
-    ax = fig.add_subplot()
-    ax.semilogy(res.history, marker=".")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("objective J")
-    ax.set_title("gradient-descent objective history")
-    ax.grid(True, alpha=0.3)
-    paths.append(_save(fig, out / "objective_history.png"))
-
-    fig = _figure(figsize=(10, 4), layout="constrained")
-    axes = fig.subplots(1, 2)
-    colors = {"paper": "C0", "tuned": "C1", "grid_best": "C2"}
-    for name, (t, e) in traces.items():
-        for j, ax in enumerate(axes):
-            for k in range(e.shape[0]):
-                ax.semilogy(t, np.maximum(e[k, :, j], 1e-16), color=colors.get(name, "k"), alpha=0.6,
-                            label=name if k == 0 else None)  # fmt: skip
-    for j, ax in enumerate(axes):
-        ax.set_xlabel("t [s]")
-        ax.set_title(("platform ||(l, theta~)||", "arm error norm")[j])
-        ax.grid(True, alpha=0.3)
-        ax.legend()
-    paths.append(_save(fig, out / "validation_errors.png"))
-    return paths
