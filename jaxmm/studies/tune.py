@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable
 
 import jax
@@ -715,8 +716,10 @@ def minimize(obj: RolloutObjective, x0s, log_gains0, *, optimizer="lbfgs", stop:
                     d, state = direction(jnp.asarray(g), state, jnp.asarray(u))
                 p = -np.asarray(d, float)
             amax = max_step / max(float(np.max(np.abs(p))), 1e-300)
-            alpha, *_ = line_search(lambda v: vg_u(v)[0], lambda v: vg_u(v)[1], u, p, gfk=g, old_fval=J, c1=1e-4,
-                                    c2=0.9, amax=amax, maxiter=20)  # fmt: skip
+            with warnings.catch_warnings():  # a failed search is reported as the run's status, not as a warning
+                warnings.simplefilter("ignore", RuntimeWarning)  # scipy's LineSearchWarning is one
+                alpha, *_ = line_search(lambda v: vg_u(v)[0], lambda v: vg_u(v)[1], u, p, gfk=g, old_fval=J,
+                                        c1=1e-4, c2=0.9, amax=amax, maxiter=20)  # fmt: skip
             if alpha is None:
                 status = "linesearch"
                 it -= 1
@@ -1247,6 +1250,7 @@ class StepCheck:
     dt: float
     objective: dict
     half_step: dict
+    mode: str = "dynamic"
 
     def change(self, name) -> float:
         """(J(dt / 2) - J(dt)) / |J(dt)|."""
@@ -1272,10 +1276,12 @@ class StepCheck:
             out.append(f"The objective changes by up to {100 * worst:.3g} % when the step is halved: rerun with a "
                        "smaller --dt before relying on the tuned gains.")  # fmt: skip
         if lam > LAM_DT_WARN:
+            why = ("in kinematic mode nothing penalises large gains; bound them (--bounds), tune in dynamic mode with "
+                   "the torque penalty, or shorten --dt and compare" if self.mode == "kinematic" else
+                   "bound the gains (--bounds), raise the torque penalty, or shorten --dt and compare")  # fmt: skip
             out.append(f"At the tuned gains RK4 meets |lambda dt| = {lam:.3g} (> {LAM_DT_WARN:g}; stable to 2.78, but "
-                       "no longer accurate): the optimum may be set by the integrator's error rather than by the "
-                       "loop (in kinematic mode nothing penalises large gains); bound the gains (--bounds), penalise "
-                       "torques in dynamic mode, or shorten --dt and compare.")  # fmt: skip
+                       f"no longer accurate): the optimum may be set by the integrator's error rather than by the "
+                       f"loop; {why}.")  # fmt: skip
         return out
 
     def record(self, max_lam_dt: dict | None = None) -> dict:
@@ -1294,9 +1300,8 @@ def step_check(obj: RolloutObjective, gain_sets: dict, x0s) -> StepCheck:
     names = list(gain_sets)
     pts = np.array([[np.log(gain_sets[n][k]) for k in obj.keys] for n in names])
     a, b = obj.values(pts, x0s), half.values(pts, x0s)
-    return StepCheck(
-        obj.dt, {n: float(a[i]) for i, n in enumerate(names)}, {n: float(b[i]) for i, n in enumerate(names)}
-    )
+    return StepCheck(obj.dt, {n: float(v) for n, v in zip(names, a, strict=True)},
+                     {n: float(v) for n, v in zip(names, b, strict=True)}, obj.mode)  # fmt: skip
 
 
 def mass_keys(system) -> tuple[str, ...]:
