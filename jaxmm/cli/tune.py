@@ -172,6 +172,10 @@ def run(args, ctx) -> int:
     if not math.isfinite(res.objective):
         stiff = T.stiffness_note(obj, res.initial)
         raise InputError(f"no grid point has a finite objective{stiff}: shorten --dt or change --grid-span/--bounds")
+    warnings = []
+    if not math.isfinite(res.base_objective):
+        warnings.append(f"the paper gains' objective is not finite{T.stiffness_note(obj, res.initial)}; the tuned "
+                        "gains come from the grid points that are")  # fmt: skip
     gain_sets = {"paper": res.initial, "grid best": res.grid.best, "tuned": res.tuned}
     ctx.say("Hessian and profiles at the tuned point ...")
     fl = T.flatness(obj, x_train, res.log_gains)
@@ -208,7 +212,7 @@ def run(args, ctx) -> int:
     print(study.stop_line())
     for note in res.grid.notes:
         print(f"grid: {note}")
-    for line in sc.warnings(study.max_lam_dt()):
+    for line in warnings + sc.warnings(study.max_lam_dt()):
         print(f"warning: {line}")
     print("tuned: " + ", ".join(f"{k} = {v:.6g}" for k, v in res.tuned.items()))
     print(f"report: {rep['html']}")
