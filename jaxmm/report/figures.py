@@ -23,6 +23,9 @@ which computes no torques):
 
 Every panel marks the first time each diagnostic flag was raised (and which), and every title names the
 system and the mode.
+
+:func:`compare_figures` draws the same panels with several runs overlaid (the tuning report's paper vs tuned
+gains): one colour per run, each run's flags marked in its colour, the torque scale set by all of them.
 """
 
 from __future__ import annotations
@@ -91,26 +94,43 @@ def _new(n_axes: int = 1, height: float | None = None):
     return fig, list(axes)
 
 
-def _suptitle(fig, text: str, view: TrajectoryView):
+def _runs(views) -> list[tuple[str | None, TrajectoryView]]:
+    """One view, or several to overlay: a sequence of (label, view) pairs (the first one's title is used)."""
+    return [(None, views)] if isinstance(views, TrajectoryView) else list(views)
+
+
+def _suptitle(fig, text: str, views):
+    """The figure's title (the first view's title, default its system and mode) and the flag marks of every
+    run (``views``: one view, or (label, view) pairs)."""
+    runs = _runs(views)
+    view = runs[0][1]
     sub = view.title or f"{KIND_LABELS.get(view.system, '')} {view.system}, {view.mode} mode".strip()
     fig.suptitle(f"{text}\n{sub}", fontsize=11)
-    _mark_flags(fig, view)
+    _mark_flags(fig, runs)
 
 
 FLAG_STYLES = ("C3", "C4", "C5", "C6")
 
 
-def _mark_flags(fig, view: TrajectoryView):
-    """On every time axis of ``fig``: a vertical line at each flag's first time, with what it is."""
-    if not view.flags:
+def _mark_flags(fig, views):
+    """On every time axis of ``fig``: a vertical line at each flag's first time, with what it is. Several runs
+    (overlays): each run's flags in that run's colour, named with its label."""
+    runs = _runs(views)
+    many = len(runs) > 1
+    marks = []  # (t, text, colour), in time order within each run
+    for j, (label, view) in enumerate(runs):
+        for i, (name, t) in enumerate(sorted(view.flags.items(), key=lambda kv: kv[1])):
+            color = f"C{j}" if many else FLAG_STYLES[i % len(FLAG_STYLES)]
+            who = f"{label}: " if many and label else ""
+            marks.append((t, f"{who}first flag: {name}, t = {t:.4g} s", color))
+    if not marks:
         return
     for ax in fig.axes:
         if ax.get_xlabel() != "t [s]" and not ax.get_shared_x_axes().get_siblings(ax)[1:]:
             continue  # not a time axis (the XY plot)
-        for j, (name, t) in enumerate(sorted(view.flags.items(), key=lambda kv: kv[1])):
-            color = FLAG_STYLES[j % len(FLAG_STYLES)]
+        for j, (t, text, color) in enumerate(marks):
             ax.axvline(t, color=color, ls=":", lw=1.3)
-            ax.annotate(f"first flag: {name}, t = {t:.4g} s", (t, 1.0), xycoords=("data", "axes fraction"),
+            ax.annotate(text, (t, 1.0), xycoords=("data", "axes fraction"),
                         xytext=(3, -3 - 9 * j), textcoords="offset points", ha="left", va="top", fontsize=7,
                         color=color, bbox=dict(fc="white", alpha=0.7, lw=0, pad=0.5))  # fmt: skip
 
@@ -124,18 +144,28 @@ def _time_series(ax, t, y, ylabel, *, label=None, color=None):
     ax.set_xlim(t[0], t[-1])
 
 
-def _error_stack(view: TrajectoryView, rows, text):
+def _series(ax, runs, y_of, ylabel):
+    """One time series per run on ``ax`` (colour per run, a legend when there are several)."""
+    for j, (label, view) in enumerate(runs):
+        _time_series(ax, view.t, y_of(view), ylabel, label=label, color=f"C{j}" if len(runs) > 1 else None)
+    if len(runs) > 1:
+        ax.legend(loc="best", fontsize=8)
+
+
+def _error_stack(views, rows, text):
     """One figure of stacked error time series: rows = [(signal name, y label, panel title)]."""
+    runs = _runs(views)
     fig, axes = _new(len(rows))
     for ax, (name, ylabel, title) in zip(axes, rows, strict=True):
-        _time_series(ax, view.t, view.signals[name], ylabel)
+        _series(ax, runs, lambda v, name=name: v.signals[name], ylabel)
         ax.set_title(title, fontsize=10)
     axes[-1].set_xlabel("t [s]")
-    _suptitle(fig, text, view)
+    _suptitle(fig, text, runs)
     return fig
 
 
 # --- the figures ----------------------------------------------------------------------
+# Each takes one TrajectoryView, or a sequence of (label, TrajectoryView) to overlay (:func:`compare_figures`).
 def error_norms(view: TrajectoryView) -> dict:
     """{"platform": ||(l, theta~)||, "arm": ||xi_m|| (nh,nh) or ||(e_p, e_s)|| (nh,h)} along the run, as the
     summaries measure them (``StepInfo.errors``)."""
@@ -148,23 +178,30 @@ def error_norms(view: TrajectoryView) -> dict:
     return {"platform": platform, "arm": arm}
 
 
-def errors(view: TrajectoryView):
-    """The two path-following error norms on a log axis (what the sweeps' rates and settling times measure)."""
+def errors(view):
+    """The two path-following error norms on a log axis (what the sweeps' rates and settling times measure);
+    several runs: one colour per run, the arm dashed."""
+    runs = _runs(view)
+    first = runs[0][1]
+    many = len(runs) > 1
     fig, (ax,) = _new(1, height=3.8)
-    arm = r"$\|\xi_m\|$" if view.system == "nhnh" else r"$\|(e_p, e_s)\|$"
-    for e, color, lab in zip(error_norms(view).values(), ("C0", "C1"),
-                             (r"platform $\|(l, \tilde\theta)\|$", f"arm {arm}"), strict=True):  # fmt: skip
-        ax.semilogy(view.t, np.maximum(np.abs(e), 1e-16), lw=1.4, color=color, label=lab)
+    arm = r"$\|\xi_m\|$" if first.system == "nhnh" else r"$\|(e_p, e_s)\|$"
+    names = (r"platform $\|(l, \tilde\theta)\|$", f"arm {arm}")
+    for j, (run_label, v) in enumerate(runs):
+        for k, (e, lab) in enumerate(zip(error_norms(v).values(), names, strict=True)):
+            color = f"C{j}" if many else f"C{k}"
+            ax.semilogy(v.t, np.maximum(np.abs(e), 1e-16), lw=1.4, color=color,
+                        ls="--" if many and k else "-", label=f"{run_label}: {lab}" if many else lab)  # fmt: skip
     ax.set_xlabel("t [s]")
     ax.set_ylabel("error norm [m, rad]")
-    ax.set_xlim(view.t[0], view.t[-1])
+    ax.set_xlim(first.t[0], first.t[-1])
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="lower left", fontsize=9)
-    _suptitle(fig, "Path-following errors of the platform and the arm (log scale)", view)
+    ax.legend(loc="lower left", fontsize=8 if many else 9)
+    _suptitle(fig, "Path-following errors of the platform and the arm (log scale)", runs)
     return fig
 
 
-def ee_errors(view: TrajectoryView):
+def ee_errors(view):
     """(nh,h) end-effector errors e = k(q_r) - Pi(s), arm base frame (paper Figs. 6-8)."""
     rows = [
         ("e_x", r"$e_x$ [m]", "x coordinate (cf. paper Fig. 6)"),
@@ -174,7 +211,7 @@ def ee_errors(view: TrajectoryView):
     return _error_stack(view, rows, r"RTR end-effector error $k(q_r) - \Pi(s)$ (arm base frame)")
 
 
-def tip_errors(view: TrajectoryView):
+def tip_errors(view):
     """(nh,nh) tip position minus its projection on the arm path, X_b Z_b plane (paper Figs. 12-13)."""
     rows = [
         ("e_x", r"$e_x$ [m]", "x coordinate (cf. paper Fig. 12)"),
@@ -183,7 +220,7 @@ def tip_errors(view: TrajectoryView):
     return _error_stack(view, rows, r"3-pendulum tip error $p - \Pi(s_m)$ ($X_b Z_b$ plane)")
 
 
-def arm_frenet_errors(view: TrajectoryView):
+def arm_frenet_errors(view):
     """(nh,nh) the arm's Frenet errors xi_m = (l_m, th~_m) (paper Fig. 14 and the distance error)."""
     rows = [
         ("l_m", r"$l_m$ [m]", r"distance error $l_m$"),
@@ -192,39 +229,51 @@ def arm_frenet_errors(view: TrajectoryView):
     return _error_stack(view, rows, r"3-pendulum Frenet errors $\xi_m = (l_m, \tilde\theta_m)$")
 
 
-def platform_xy(view: TrajectoryView):
-    """Platform XY path against the desired line (paper Fig. 9)."""
+def platform_xy(view):
+    """Platform XY path against the desired line (paper Fig. 9); several runs: one colour per run, one start."""
+    runs = _runs(view)
+    first = runs[0][1]
     fig, (ax,) = _new(1, height=4.8)
-    x, y = view.column("x"), view.column("y")
-    d = np.asarray(view.desired_xy)
+    d = np.asarray(first.desired_xy)
     ax.plot(d[:, 0], d[:, 1], "--", color="0.35", lw=1.2, label="desired path")
-    ax.plot(x, y, lw=1.6, color="C0", label="platform (point M)")
-    ax.plot(x[:1], y[:1], "o", color="C2", label=f"start, t = {view.t[0]:g} s")
-    ax.plot(x[-1:], y[-1:], "s", color="C3", label=f"end, t = {view.t[-1]:g} s")
+    if len(runs) == 1:
+        x, y = first.column("x"), first.column("y")
+        ax.plot(x, y, lw=1.6, color="C0", label="platform (point M)")
+        ax.plot(x[:1], y[:1], "o", color="C2", label=f"start, t = {first.t[0]:g} s")
+        ax.plot(x[-1:], y[-1:], "s", color="C3", label=f"end, t = {first.t[-1]:g} s")
+    else:
+        for j, (label, v) in enumerate(runs):
+            x, y = v.column("x"), v.column("y")
+            ax.plot(x, y, lw=1.6, color=f"C{j}", label=f"{label}: point M")
+            ax.plot(x[-1:], y[-1:], "s", color=f"C{j}")
+        x, y = first.column("x"), first.column("y")
+        ax.plot(x[:1], y[:1], "o", color="k", label=f"start, t = {first.t[0]:g} s (squares: the ends)")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=9)
-    _suptitle(fig, "Mobile platform path, XY plot (cf. paper Fig. 9)", view)
+    _suptitle(fig, "Mobile platform path, XY plot (cf. paper Fig. 9)", runs)
     return fig
 
 
-def platform_l(view: TrajectoryView):
+def platform_l(view):
     """Platform distance error l(t) (paper Fig. 10)."""
+    runs = _runs(view)
     fig, (ax,) = _new(1)
-    _time_series(ax, view.t, view.signals["l"], "$l$ [m]")
+    _series(ax, runs, lambda v: v.signals["l"], "$l$ [m]")
     ax.set_xlabel("t [s]")
-    _suptitle(fig, "Mobile platform distance error $l$ (cf. paper Fig. 10)", view)
+    _suptitle(fig, "Mobile platform distance error $l$ (cf. paper Fig. 10)", runs)
     return fig
 
 
-def platform_theta(view: TrajectoryView):
+def platform_theta(view):
     """Platform orientation error th~(t) (paper Fig. 11)."""
+    runs = _runs(view)
     fig, (ax,) = _new(1)
-    _time_series(ax, view.t, view.signals["theta_err"], r"$\tilde\theta$ [rad]")
+    _series(ax, runs, lambda v: v.signals["theta_err"], r"$\tilde\theta$ [rad]")
     ax.set_xlabel("t [s]")
-    _suptitle(fig, r"Mobile platform orientation error $\tilde\theta$ (cf. paper Fig. 11)", view)
+    _suptitle(fig, r"Mobile platform orientation error $\tilde\theta$ (cf. paper Fig. 11)", runs)
     return fig
 
 
@@ -245,42 +294,55 @@ def robust_limits(y, q: float = 0.01, pad: float = 0.15):
     return float(lo), float(hi)
 
 
-def torques(view: TrajectoryView):
+def torques(view):
     """Applied inputs: the two wheel torques on one axes, then one axes per arm input. Each axes is scaled to
-    the bulk of its inputs (:func:`robust_limits`); a peak beyond it is written in the panel."""
-    names = list(view.tau_names)
+    the bulk of its inputs (:func:`robust_limits`, over every run drawn); a peak beyond it is written in the
+    panel. Several runs: one colour per run, the left wheel dashed."""
+    runs = _runs(view)
+    first = runs[0][1]
+    names = list(first.tau_names)
     wheels = [n for n in names if n in ("tau_R", "tau_L")]
     groups = ([wheels] if wheels else []) + [[n] for n in names if n not in wheels]
     fig, axes = _new(len(groups))
+    many = len(runs) > 1
     for ax, group in zip(axes, groups, strict=True):
-        for k, name in enumerate(group):
-            label = TAU_LABELS.get(name, name)
-            _time_series(ax, view.t, view.tau[:, names.index(name)], None, label=label, color=f"C{k}")
+        for j, (run_label, v) in enumerate(runs):
+            for k, name in enumerate(group):
+                label = TAU_LABELS.get(name, name)
+                if many:
+                    label = f"{run_label}: {label}" if len(group) > 1 else run_label
+                _time_series(ax, v.t, v.tau[:, names.index(name)], None, label=label,
+                             color=f"C{j}" if many else f"C{k}")  # fmt: skip
+                if many and k:
+                    ax.lines[-1].set_linestyle("--")
         unit = TAU_UNITS.get(group[0], "N m")
         ax.set_ylabel(f"{', '.join(TAU_LABELS.get(n, n) for n in group)} [{unit}]")
-        ys = np.concatenate([view.tau[:, names.index(n)] for n in group])
+        ys = np.concatenate([v.tau[:, names.index(n)] for _, v in runs for n in group])
         lim = robust_limits(ys)
         if lim is not None:
             ax.set_ylim(*lim)
             peaks = []
-            for name in group:
-                y = view.tau[:, names.index(name)]
-                i = int(np.nanargmax(np.abs(y)))
-                if not lim[0] <= y[i] <= lim[1]:
-                    peaks.append(f"{TAU_LABELS.get(name, name)} {y[i]:.3g} {unit} at t = {view.t[i]:.3g} s")
+            for run_label, v in runs:
+                for name in group:
+                    y = v.tau[:, names.index(name)]
+                    i = int(np.nanargmax(np.abs(y)))
+                    if not lim[0] <= y[i] <= lim[1]:
+                        who = f"{run_label}: " if many else ""
+                        peaks.append(f"{who}{TAU_LABELS.get(name, name)} {y[i]:.3g} {unit} at t = {v.t[i]:.3g} s")
             if peaks:
                 ax.text(0.99, 0.04, "off scale: " + "; ".join(peaks), transform=ax.transAxes, ha="right",
                         va="bottom", fontsize=7, color="0.3", bbox=dict(fc="white", alpha=0.8, lw=0))  # fmt: skip
+        if len(group) > 1 or many:
+            ax.legend(loc="best", fontsize=8 if many else 9)
         if len(group) > 1:
-            ax.legend(loc="best", fontsize=9)
-            ax.set_title("wheel torques", fontsize=10)
+            ax.set_title("wheel torques" + (" (left wheel dashed)" if many else ""), fontsize=10)
         else:
             ax.set_title(f"arm input {TAU_LABELS.get(group[0], group[0])}", fontsize=10)
     axes[-1].set_xlabel("t [s]")
     text = "Applied inputs"
-    if view.mode == "kinematic":
+    if first.mode == "kinematic":
         text += " (kinematic mode: velocities imposed, no torques computed)"
-    _suptitle(fig, text, view)
+    _suptitle(fig, text, runs)
     return fig
 
 
@@ -301,9 +363,22 @@ def simulate_figures(view: TrajectoryView, only=None) -> dict:
     return {name: _MAKERS[name](view) for name in figure_names(view.system, view.mode) if only is None or name in only}
 
 
+def compare_figures(views, names=None) -> dict:
+    """The same panels with several runs overlaid: ``views`` = [(label, TrajectoryView)] (one system and mode;
+    the first view's title goes into every figure's title, each run's flags are marked in its colour);
+    ``names``: which figures (default all of :func:`figure_names` for that system and mode). Returns
+    {file name: Figure}."""
+    runs = list(views)
+    if not runs:
+        raise ValueError("compare_figures needs at least one (label, view) pair")
+    first = runs[0][1]
+    return {name: _MAKERS[name](runs) for name in (names or figure_names(first.system, first.mode))}
+
+
 def save_png(fig, path):
     """Write ``fig`` as PNG to ``path`` atomically (see :func:`jaxmm.io.write_atomic`)."""
     return write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=DPI))
 
 
-__all__ = ["FIGURES", "TrajectoryView", "figure_names", "simulate_figures", "save_png", "error_norms", "robust_limits"]
+__all__ = ["FIGURES", "TrajectoryView", "compare_figures", "figure_names", "simulate_figures", "save_png",
+           "error_norms", "robust_limits"]  # fmt: skip
