@@ -354,7 +354,8 @@ def _run_child(kind, devices=None, env=None, **kw):
                                  text=True, env=e, timeout=CHILD_TIMEOUT)  # fmt: skip
             break
         except subprocess.TimeoutExpired:
-            # seen in BENCHMARKS.md: an XLA CPU execution that never completes (every thread idle)
+            # seen in BENCHMARKS.md: an XLA CPU execution that never completed (both pool threads blocked in
+            # LAPACK custom calls; fixed by jaxmm.linalg, see tests/test_reference_hang.py); kept as a guard
             print(f"<!-- {kind} {kw} timed out after {CHILD_TIMEOUT} s (attempt {attempt}) -->", flush=True)
             if attempt == RETRIES + 1:
                 return dict(kind=kind, **kw, devices=devices, error=[f"hung: timed out after {CHILD_TIMEOUT} s "

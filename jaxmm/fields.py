@@ -31,6 +31,7 @@ import warnings
 import jax
 import jax.numpy as jnp
 
+from . import linalg
 from . import summaries as _summ
 from .choices import RHS
 from .integrate import VectorField, rk4_step
@@ -85,7 +86,12 @@ def closed_form_of(system, *, mode, coriolis, correction, exact_model, example, 
             else:
                 fn = lambda x, g, p, n, t: system.rhs(x, g, p, n, t, **opts)  # noqa: E731
                 args = (x, gains, plant, nominal, task)
-            _FORMS[key] = closed_form(fn, *args, name=tag, cache_dir=settings.closed_form_dir, on_derive=on_derive)
+            # Traced with JAX's own linear-algebra primitives (jaxmm.linalg.lapack_primitives), which the symbolic
+            # evaluator solves in closed form; the reference itself runs jaxmm.linalg's unrolled versions (XLA:CPU's
+            # batched LAPACK calls can deadlock its thread pool).
+            with linalg.lapack_primitives():
+                _FORMS[key] = closed_form(fn, *args, name=tag, cache_dir=settings.closed_form_dir,
+                                          on_derive=on_derive)  # fmt: skip
         return _FORMS[key]
 
 

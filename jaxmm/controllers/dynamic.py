@@ -12,8 +12,7 @@ gives Q* Edot = -(K + C* + C_K) E (paper (33)).
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
+from .. import linalg
 from ..models.lagrange import Reduced
 
 
@@ -22,4 +21,4 @@ def computed_torque(red: Reduced, zeta, zeta_r, zeta_r_dot, K_diag, use_correcti
     E = zeta - zeta_r
     damping = K_diag * E + (red.CK @ E if use_correction else 0.0)
     rhs = red.Qs @ zeta_r_dot + red.Cs @ zeta_r + red.Ds - damping
-    return jnp.linalg.solve(red.Bs, rhs)
+    return linalg.solve(red.Bs, rhs)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .. import linalg
 from ..models.mobile_manipulator import PendulumMobileManipulator
 from ..paths import Frenet, frenet
 
@@ -32,5 +33,5 @@ def frenet_arm_control(q_r, params, path, Lambda):
     dxi, fr = jax.jacfwd(xi, has_aux=True)(q_r)
     xi_m = jnp.stack([fr.l, fr.theta])
     K_l = dxi @ PendulumMobileManipulator.G2(q_r, params)
-    u_r = -jnp.linalg.solve(K_l, Lambda @ xi_m)
+    u_r = -linalg.solve(K_l, Lambda @ xi_m)
     return u_r, xi_m, K_l, fr

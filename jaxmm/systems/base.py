@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .. import linalg
 from .._pytree import frozen
 from ..choices import MODES
 from ..controllers import computed_torque
@@ -94,8 +95,8 @@ def velocity_error_rate(Qs, A, iterations=12):
     estimate. The iterate's direction, hence the result, is that of the
     normalised power iteration; only rounding differs.
     """
-    L = jnp.linalg.cholesky(Qs)
-    tri = jax.scipy.linalg.solve_triangular
+    L = linalg.cholesky(Qs)  # jaxmm.linalg, not LAPACK: see there (a hang at large batches on XLA:CPU)
+    tri = linalg.solve_triangular
     M = tri(L, tri(L, A.T, lower=True).T, lower=True)
     MtM = M.T @ M
     tiny = jnp.finfo(M.dtype).tiny
@@ -204,7 +205,7 @@ class System:
             tau = computed_torque(red_c, zeta, zr, zr_dot, K, use_ck)
             # An exact model (the same pytree passed as plant and nominal) is reduced once.
             red_p = red_c if plant is nominal else self.reduced(q, zeta, plant, coriolis)
-            zeta_dot = jnp.linalg.solve(red_p.Qs, red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds)
+            zeta_dot = linalg.solve(red_p.Qs, red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds)
             xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
             E = zeta - zr
             lyapunov = lyapunov + 0.5 * E @ red_c.Qs @ E
@@ -221,7 +222,7 @@ class System:
         """
         q, zeta, c = self.split(x)
         red = self.reduced(q, zeta, plant, coriolis)
-        zeta_dot = jnp.linalg.solve(red.Qs, red.Bs @ tau - red.Cs @ zeta - red.Ds)
+        zeta_dot = linalg.solve(red.Qs, red.Bs @ tau - red.Cs @ zeta - red.Ds)
         return jnp.concatenate([red.G @ zeta, zeta_dot, jnp.zeros_like(c)])
 
     def initial_state(self, x0, gains, nominal, task, mode):
