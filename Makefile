@@ -15,8 +15,8 @@ $(VENV)/.installed: pyproject.toml $(BIN)/activate
 	touch $@
 
 run: $(VENV)/.installed
-	$(BIN)/jaxmm simulate --system nhh --scenario paper --t-final 20 --out $(OUT)/paper_nhh
-	$(BIN)/jaxmm simulate --system nhnh --scenario paper --t-final 20 --out $(OUT)/paper_nhnh
+	$(BIN)/jaxmm simulate --system nhh --scenario paper --t-final 20 --out $(OUT)/paper_nhh --force
+	$(BIN)/jaxmm simulate --system nhnh --scenario paper --t-final 20 --out $(OUT)/paper_nhnh --force
 	rm -rf $(OUT)/quickstart
 	$(BIN)/jaxmm sweep sweeps/quickstart.toml --out $(OUT)/quickstart
 	@echo "Figures: $(OUT)/paper_nhh/*.png and $(OUT)/paper_nhnh/*.png"

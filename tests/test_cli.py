@@ -369,6 +369,7 @@ def test_interrupted_figure_leaves_no_partial_file(tmp_path, monkeypatch, nhh_ru
 
 
 # --- the installed console script ---------------------------------------------------------------
+@pytest.mark.slow
 def test_console_script(tmp_path):
     exe = Path(sys.executable).with_name("jaxmm")
     if not exe.exists():

@@ -18,8 +18,6 @@ be equal too.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import signal
@@ -31,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sweep_support import run_cli, sweep_cli
 
-from jaxmm import cli
 from jaxmm.studies.sweep import load_spec
 from jaxmm.studies.sweep import run as sweep_run
 from jaxmm.studies.sweep.shard import describe_missing, parse_shard, shard_chunks, shard_of
@@ -66,18 +64,6 @@ seed = 3
 """
 N_CHUNKS = 60
 LEGITIMATELY_DIFFERENT_ATTRS = {"provenance", "execution", "complete"}
-
-
-def run_cli(argv):
-    """(exit status, stdout, stderr) of one in-process run of the command line."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main([str(a) for a in argv])
-    return rc, out.getvalue(), err.getvalue()
-
-
-def sweep_cli(spec_path, out, *extra):
-    return run_cli(["sweep", spec_path, "--out", out, "--no-report", "-q", *extra])
 
 
 def markers(out: Path) -> set[int]:
@@ -201,6 +187,7 @@ def _idle(client, timeout=60):
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_killed_worker_loses_only_its_chunk(spec_path, reference, cluster, tmp_path):
     lc, client = cluster
     _idle(client)
@@ -239,6 +226,7 @@ def test_killed_worker_loses_only_its_chunk(spec_path, reference, cluster, tmp_p
     assert all(w["compiles"] == 1 for w in _execution(out)["workers"].values())
 
 
+@pytest.mark.slow
 def test_client_interrupted_resumes_on_another_scheduler(spec_path, reference, cluster, tmp_path, monkeypatch):
     """Ctrl-C on the client of a Dask run, then --resume without Dask: only the missing chunks are computed."""
     import distributed
@@ -274,6 +262,7 @@ def test_client_interrupted_resumes_on_another_scheduler(spec_path, reference, c
     assert_identical(open_results(out), reference)
 
 
+@pytest.mark.slow
 def test_workers_without_the_store_return_their_chunks(spec_path, reference, cluster, tmp_path, monkeypatch):
     """No shared filesystem: the workers do not find the client's token, so the client writes every chunk."""
     from jaxmm.studies.sweep import dist
@@ -311,6 +300,7 @@ def test_shards_merged_equal_single_process(spec_path, reference, tmp_path):
     assert rc == 0, err
 
 
+@pytest.mark.slow
 def test_missing_shard_is_named(spec_path, reference, tmp_path):
     out = tmp_path / "out"
     for i in (1, 3):

@@ -8,8 +8,6 @@ system and mode, with an exact model and under model mismatch.
 """
 
 import dataclasses
-import tempfile
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -28,8 +26,11 @@ from jaxmm.fastpath import symbolic as S
 from jaxmm.fastpath.ffi import build_kernels
 from jaxmm.runtime import Settings
 
-# Everything in this module is derived from scratch (no closed form read from a user's disk cache).
-SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_fast_")))
+# The suite's one closed-form cache (the default, ~/.cache/jaxmm): each configuration is derived and its C kernels
+# built once per machine, by whichever test needs it first (on CI's clean machine, from scratch). The forms are keyed
+# on the traced function, so a code change derives anew; test_disk_cache_is_used_and_keyed_on_the_function checks
+# that with a fresh directory. (A private cache here derived every configuration twice per run: minutes on 2 cores.)
+SETTINGS = Settings()
 HAVE_C = C.probe(SETTINGS.closed_form_dir) is None
 needs_c = pytest.mark.skipif(not HAVE_C, reason=f"no working C compiler: {C.probe(SETTINGS.closed_form_dir)}")
 BACKENDS = ["xla", pytest.param("c", marks=needs_c)]
@@ -49,8 +50,13 @@ def _form(S_, mode, example, exact=True):
 CONFIGS = [("nhnh", "dynamic"), ("nhnh", "kinematic"), ("nhh", "dynamic"), ("nhh", "kinematic")]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("name,mode", CONFIGS)
+# XLA compiling a dynamic loop's closed form takes 20-45 s: those two run with -m slow (C, the CPU default, and the
+# kinematic loops on XLA run by default).
+@pytest.mark.parametrize(
+    "name,mode,backend",
+    [pytest.param(n, m, b, marks=[pytest.mark.slow] if (m, b) == ("dynamic", "xla") else [needs_c] if b == "c" else [])
+     for n, m in CONFIGS for b in ("xla", "c")],
+)  # fmt: skip
 def test_rhs_matches_reference_at_random_states(name, mode, backend):
     S_ = jaxmm.get_system(name)
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
@@ -68,7 +74,7 @@ def test_rhs_matches_reference_at_random_states(name, mode, backend):
     assert _rel(jax.vmap(lambda x: fast.rate(x, (g, p, p, task)))(xs), got[0]) < 1e-13
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", [pytest.param("xla", marks=pytest.mark.slow), pytest.param("c", marks=needs_c)])
 def test_rhs_matches_reference_under_model_mismatch(backend):
     """Plant and controller with different parameters: the closed form keeps both pytrees apart."""
     S_ = jaxmm.NHNH
@@ -109,6 +115,7 @@ def test_rollout_matches_reference_over_1000_steps(name, mode, backend):
         np.testing.assert_allclose(fast.summary[key], ref.summary[key], rtol=1e-11, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_numpy_namespace_is_a_vectorised_numpy_rhs():
     """The same generated source on NumPy arrays (batch, ) per scalar: equals the JAX closed form."""
     S_ = jaxmm.NHNH
@@ -240,6 +247,7 @@ def test_c_kernel_batch_layouts_equal_one_rollout_at_a_time():
 
 
 @needs_c
+@pytest.mark.slow
 def test_c_kernel_derivatives_are_those_of_the_closed_form():
     S_, cf, kern, g, p, task = _nhnh_dynamic()
     x = _random_inputs(S_, 1, seed=2)[0]
@@ -254,8 +262,8 @@ def test_c_kernel_derivatives_are_those_of_the_closed_form():
 @pytest.mark.parametrize("name", ["nhnh", "nhh"])
 def test_fused_c_step_is_the_rk4_step_of_its_stages(name):
     """field.step (one C call per RK4 step) == jaxmm.integrate.rk4_step on the C stage kernels, at random
-    states, for batches that do not fill a block, with one dt and with a dt per rollout; its JVP is that
-    of the RK4 step of the JAX closed form."""
+    states, for batches that do not fill a block, with one dt and with a dt per rollout (its derivatives: the
+    next test)."""
     from jaxmm.integrate import rk4_step
 
     S_ = jaxmm.get_system(name)
@@ -274,7 +282,20 @@ def test_fused_c_step_is_the_rk4_step_of_its_stages(name):
             assert _rel(a, b[:n]) < 1e-14
     one_dt = jax.jit(jax.vmap(lambda x: rhs.step(x, 2e-3, args)))(xs)  # dt unbatched (stride 0)
     np.testing.assert_array_equal(one_dt[0][1], fused(xs, dts)[0][1])
-    x = xs[0]
+
+
+@needs_c
+@pytest.mark.slow  # compiles jacfwd and grad of both steps (about a minute on 2 cores)
+@pytest.mark.parametrize("name", ["nhnh", "nhh"])
+def test_fused_c_step_derivatives_are_those_of_the_jax_rk4_step(name):
+    """The fused step's JVP (its custom_jvp rule) is that of the RK4 step of the JAX closed form."""
+    from jaxmm.integrate import rk4_step
+
+    S_ = jaxmm.get_system(name)
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    args = (g, p, p, task)
+    rhs = _field(S_, "dynamic", (S_.paper_state(), args), "c")
+    x = _random_inputs(S_, 5, seed=3)[0]
     cf = _form(S_, "dynamic", (x, args))
     jx = lambda x: rk4_step(lambda y: cf(y, g, p, task, ops=namespaces.FAST_JAX), x, 1e-3)[0]  # noqa: E731
     jc = lambda x: rhs.step(x, 1e-3, args)[0]  # noqa: E731

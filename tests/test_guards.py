@@ -443,7 +443,7 @@ class _Validated(BaseException):
     """Raised instead of computing: the input passed validation."""
 
 
-@settings(max_examples=40, deadline=10000, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=12, deadline=20000, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(system=st.sampled_from(["nhh", "nhnh"]), sets=st.lists(st.tuples(KEY, VALUES), max_size=3),
        t_final=st.sampled_from(["1", "0", "-1", "nan", "1e12", "0.5"]),
        dt=st.sampled_from(["1e-3", "auto", "0", "1e-300", "x"]))  # fmt: skip

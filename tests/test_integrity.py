@@ -26,7 +26,6 @@ import pytest
 
 from jaxmm import InputError, cli
 from jaxmm.studies.sweep import load_spec, parse_spec
-from jaxmm.studies.sweep import run as sweep_run
 from jaxmm.studies.sweep.store import (
     STALE_CREATING_S,
     VARIABLES,
@@ -72,18 +71,6 @@ def copy(done, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(done["out"], out)
     return out
-
-
-@pytest.fixture
-def count_chunks(monkeypatch):
-    calls, real = [], sweep_run.run_chunk
-
-    def counting(spec, sim, i, *rest):
-        calls.append(i)
-        return real(spec, sim, i, *rest)
-
-    monkeypatch.setattr(sweep_run, "run_chunk", counting)
-    return calls
 
 
 def chunk_file(out: Path, name: str, i: int) -> Path:

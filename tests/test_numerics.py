@@ -142,7 +142,7 @@ def det_J_closed_form(th3, p):
     return -(p.l2 + p.l3 * np.cos(th3)) * p.l3 * np.sin(th3)
 
 
-@pytest.mark.parametrize("rhs", ["reference", "generated"])
+@pytest.mark.parametrize("rhs", [pytest.param("reference", marks=pytest.mark.slow), "generated"])
 def test_step_info_det_is_the_closed_form_det_J(rhs):
     S_ = jaxmm.NHH
     p, g, task = S_.Params(), S_.paper_gains(), S_.paper_task()
@@ -223,9 +223,23 @@ def test_simulate_dt_auto(tmp_path):
 
 
 # --- tune --------------------------------------------------------------------------------------------------
-def test_tune_dt_auto_picks_the_class_the_stiffest_grid_corner_needs(tmp_path):
+def test_tune_auto_dt_picks_the_class_the_stiffest_grid_corner_needs():
     """nhh kinematic, tuning k3: at the grid corner k3 = 10 the Samson loop's fast root is
-    (k3 + sqrt(k3^2 - 4 k2 v^2)) / 2 = 9.98 1/s; the largest dt_max / 2^k with 9.98 dt <= 0.7 * 2.78 is 1/8."""
+    (k3 + sqrt(k3^2 - 4 k2 v^2)) / 2 = 9.98 1/s; the largest dt_max / 2^k with 9.98 dt <= 0.7 * 2.78 is 1/8.
+    (The library call; the CLI's whole study with --dt auto runs with -m slow.)"""
+    from jaxmm.studies.tune import auto_dt, initial_states
+
+    root = (10 + np.sqrt(100 - 4 * 0.1)) / 2
+    assert root * 0.125 <= SAFETY * RK4_STABILITY_BOUND < root * 0.25
+    x0s = initial_states("nhh", 2, 0)
+    assert auto_dt("nhh", ["gains.k3"], x0s, t_final=2.0, dt_max=1.0) == pytest.approx(0.125)
+    # the span sets the corner: at 3x the paper's k3 = 1 the fast root is 2.97 1/s, one halving
+    assert auto_dt("nhh", ["gains.k3"], x0s, t_final=2.0, dt_max=1.0, span=3.0) == pytest.approx(0.5)
+
+
+@pytest.mark.slow
+def test_tune_dt_auto_picks_the_class_the_stiffest_grid_corner_needs(tmp_path):
+    """The same through the CLI: tune.json records the request and the step (and no numerics warning)."""
     out = tmp_path / "tune"
     argv = ["tune", "--system", "nhh", "--gains", "gains.k3", "--t-final", "2", "--dt", "auto", "--dt-max", "1",
             "--iters", "2", "--n-init", "2", "--grid", "2", "--out", out, "-q"]  # fmt: skip

@@ -66,7 +66,7 @@ def test_reference_batch_4096_completes(system, devices):
     assert f"devices {devices} " in out.stdout, out.stdout
 
 
-@pytest.mark.parametrize("system", ["nhnh", "nhh"])
+@pytest.mark.parametrize("system", ["nhnh", pytest.param("nhh", marks=pytest.mark.slow)])
 def test_compiled_reference_rollout_has_no_lapack_calls(system):
     sim = jaxmm.Simulator(system, t_final=0.002, dt=1e-3, rhs="reference")
     x0 = np.tile(np.asarray(sim.system.paper_state()), (8, 1))
@@ -78,7 +78,8 @@ def test_compiled_reference_rollout_has_no_lapack_calls(system):
     assert "lapack" not in stiff.lower()
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 6])
+# 4: the largest size the models solve (the reduced inertia of the (nh,nh) loop); the others with -m slow
+@pytest.mark.parametrize("n", [4, *(pytest.param(n, marks=pytest.mark.slow) for n in (1, 2, 3, 6))])
 def test_small_linalg_agrees_with_lapack(n):
     rng = np.random.default_rng(n)
     A = rng.standard_normal((200, n, n))

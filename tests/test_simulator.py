@@ -340,6 +340,7 @@ def test_simulator_uses_step_plan(sim):
 
 
 # --- float32 ------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_float32_close_to_float64(sim):
     sim32 = jaxmm.Simulator("nhh", t_final=T_FINAL, dt=DT, save_dt=DT, dtype="float32")
     r32, r64 = sim32.run(), sim.run()

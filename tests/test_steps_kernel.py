@@ -6,8 +6,6 @@ Both run the same generated right-hand side, so they must agree to rounding: sta
 """
 
 import dataclasses
-import tempfile
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +20,7 @@ from jaxmm.integrate import VectorField
 from jaxmm.runtime import Settings
 from jaxmm.summaries import SummaryConfig
 
-SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_steps_")))
+SETTINGS = Settings()  # the suite's one closed-form cache (see tests/test_fast.py)
 pytestmark = pytest.mark.skipif(C.probe(SETTINGS.closed_form_dir) is not None, reason="no working C compiler")
 
 
@@ -68,6 +66,7 @@ def test_kernel_equals_the_per_step_path_for_summaries_only():
     assert list(np.asarray(res.summary["outcome"])) != [0, 0]
 
 
+@pytest.mark.slow
 def test_kernel_derivative_is_the_per_step_paths():
     """jax.jvp through a rollout on the kernel equals that on the per-step path (the kernel's JVP is the JAX form's
     rollout): differentiation of Simulator-style rollouts keeps working on the default path."""

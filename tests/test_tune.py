@@ -414,6 +414,7 @@ def test_cli_tiny_run_converges_and_writes_tune_json_and_a_self_contained_report
         assert "can vary by" in text and "kinematic mode" in text
 
 
+@pytest.mark.slow
 def test_cli_run_stopped_by_the_cap_says_so_everywhere(tmp_path, capsys):
     out, _ = _cli_tiny(tmp_path, 1)  # one iteration from k3 = 1: far from the optimum
     stdout = capsys.readouterr().out
