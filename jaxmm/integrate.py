@@ -68,7 +68,7 @@ def field_step(field: VectorField, x, dt, args):
 
 
 def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_tol=1e-6, frenet_tol=0.0,
-            summary: SummaryConfig | None = None):  # fmt: skip
+            summary: SummaryConfig | None = None, perturb: Callable | None = None):  # fmt: skip
     """Integrate ``field`` from ``x0`` for ``n_save * save_every`` RK4 steps of size ``dt``.
 
     Returns ``(xs, taus, diag)``: states (n_save + 1, n_x) and torques
@@ -77,6 +77,13 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
     With ``summary`` (a :class:`~jaxmm.summaries.SummaryConfig`), a fourth
     item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the
     decimated trajectory is kept: memory does not grow with ``save_every``.
+
+    ``perturb(args, step) -> args``, if given, gives the arguments the field sees during RK4 step ``step``
+    (an int32 index; ``n_save * save_every`` for the end state), the same for its four stages: how a
+    measurement error sampled per step reaches the right-hand side as an explicit input, keeping each step
+    an ordinary deterministic RK4 step. It must be a function of (args, step) alone (a counter-based draw),
+    so that a rollout does not depend on how it is batched. A rollout with ``perturb`` is integrated step by
+    step here: a kernel that runs many steps per call cannot take a new input each step.
     """
     cfg = summary or SummaryConfig()
     n_steps = n_save * save_every
@@ -86,9 +93,12 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
         return _summ.update(acc, k, x, info, dt=dt, t_tail=cfg.tail_start * n_steps * dt, cfg=cfg,
                             singular_tol=singular_tol, frenet_tol=frenet_tol)  # fmt: skip
 
+    def args_at(k):
+        return args if perturb is None else perturb(args, k)
+
     def step(carry, j):
         x, acc, k, tau_saved = carry
-        x_new, info = field_step(field, x, dt, args)
+        x_new, info = field_step(field, x, dt, args_at(k))
         # The saved torque is the one applied at the block's first state (RK4 stage 1);
         # selecting it here keeps a single RK4 copy in the compiled loop body.
         tau_saved = jnp.where(j == 0, info.tau, tau_saved)
@@ -102,7 +112,7 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
 
     acc0 = _summ.init(tau_shape.shape[0], x0.dtype)
     (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)
-    _, infoT = field(xT, args)
+    _, infoT = field(xT, args_at(k))
     acc = upd(acc, k, xT, infoT)
     xs, taus = jnp.concatenate([xs, xT[None]]), jnp.concatenate([taus, infoT.tau[None]])
     if summary is None:

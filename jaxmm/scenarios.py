@@ -6,8 +6,11 @@ syntax of :mod:`jaxmm.keys`: the CLI's ``--set``, sweep axes and ``[set]``
 tables, Monte-Carlo boxes). ``gains.Lambda`` takes one number (times I), two
 (the diagonal, ``gains.Lambda=2,3``) or four (row-major 2x2, must be
 symmetric); ``init.*`` keys place the platform in Frenet coordinates of its path
-after the ``x0.*`` keys (the unset ones keep the values of the current x0).
-:func:`get_value` reads the scalar a key names.
+after the ``x0.*`` and ``path.*`` keys (the unset ones keep the values of the current
+x0), and record the requested start's 1 - c l as ``task.start_margin``.
+``path.PART.PARAM`` sets a number of a desired path (its kind is chosen by
+:func:`set_path`), ``plant.tau_max`` the actuator limits and ``noise.*`` the
+measurement noise (``task.sensor``). :func:`get_value` reads the scalar a key names.
 """
 
 from __future__ import annotations
@@ -21,9 +24,10 @@ import numpy as np
 from ._pytree import frozen, leaf_names
 from .choices import SCENARIOS
 from .errors import InputError
-from .keys import Key, parse_key
-from .paths import frenet
+from .keys import PATH_PARTS, Key, parse_key
+from .paths import frenet, kind_of
 from .systems import System, get_system
+from .systems.base import SEED_LIMIT, Sensor
 
 
 @frozen
@@ -48,7 +52,7 @@ def scenario(system: str | System, name: str = "paper") -> Scenario:
     )  # fmt: skip
 
 
-def _numbers(key: str, value) -> list[float]:
+def _numbers(key: str, value, allow_inf: bool = False) -> list[float]:
     if isinstance(value, str):
         parts = [p.strip() for p in value.split(",")]
     else:
@@ -57,8 +61,8 @@ def _numbers(key: str, value) -> list[float]:
         out = [float(p) for p in parts]
     except (TypeError, ValueError):
         raise InputError(f"{key}: expected a number or comma-separated numbers, got {value!r}") from None
-    if not out or not all(math.isfinite(v) for v in out):
-        raise InputError(f"{key}: expected finite numbers, got {value!r}")
+    if not out or not all(math.isfinite(v) or (allow_inf and v == math.inf) for v in out):
+        raise InputError(f"{key}: expected finite numbers{' (or inf)' if allow_inf else ''}, got {value!r}")
     return out
 
 
@@ -77,7 +81,9 @@ def _lambda_matrix(key, nums):
 
 
 def _platform_from_frenet(x0, path, init):
-    """x0 with (x, y, theta) placed at Frenet coordinates (s, l, theta~) of the platform path."""
+    """(x0 with (x, y, theta) placed at Frenet coordinates (s, l, theta~) of the platform path, and 1 - c(s) l of
+    that request: at or below 0 the request lies outside the Frenet chart (a circle's l beyond its radius on the
+    inner side), and the pose it gives has other Frenet coordinates of its own)."""
     fr = frenet(path, jnp.asarray(x0[:2]), jnp.asarray(x0[2]))
     s = init.get("s", float(fr.s))
     l = init.get("l", float(fr.l))
@@ -86,7 +92,145 @@ def _platform_from_frenet(x0, path, init):
     p = np.asarray(path.position(jnp.asarray(s))) + l * np.array([-np.sin(th_r), np.cos(th_r)])
     out = np.array(x0, dtype=float)
     out[:3] = [p[0], p[1], th_r + th]
+    return out, 1.0 - float(path.curvature(jnp.asarray(s))) * l
+
+
+# --- paths -------------------------------------------------------------------------------------------------
+def path_kinds(system: System, part: str) -> dict:
+    """The path kinds the task's ``part`` ("platform" or "arm") may take, by name (InputError for another part)."""
+    if part not in system.path_kinds:
+        raise InputError(f"unknown path part {part!r}: system {system.name} has paths {list(system.path_kinds)}")
+    return system.path_kinds[part]
+
+
+def _path_field(part: str) -> str:
+    return f"{part}_path"
+
+
+def path_of(sc: Scenario, part: str):
+    return getattr(sc.task, _path_field(part))
+
+
+def path_summary(system: str | System, task) -> dict:
+    """{part: {"kind": ..., "direction": ..., PARAM: value, ...}} of a task's paths (a user curve: {"kind": its
+    class name}); JSON-ready numbers (the store keeps it as an attribute, the report reads it)."""
+    system = get_system(system)
+    out = {}
+    for part in system.path_kinds:
+        path = getattr(task, _path_field(part))
+        kind = kind_of(path, path_kinds(system, part))
+        if kind is None:
+            out[part] = {"kind": type(path).__name__}
+            continue
+        entry = {"kind": kind.name}
+        if kind.directed:
+            entry["direction"] = kind.direction(path)
+        entry.update({k: (list(v) if isinstance(v, tuple) else v) for k, v in kind.values(path).items()})
+        out[part] = entry
     return out
+
+
+def set_path(sc: Scenario, system: str | System, part: str, table: dict, where: str = "") -> Scenario:
+    """``sc`` with the path ``part`` set from ``table``: ``kind`` (a name of :func:`path_kinds`; given, the path
+    starts from that kind's defaults, else from the current path's numbers), ``direction`` ("ccw"/"cw", for the
+    kinds that have one) and any of the kind's parameters. InputError naming the entry (after ``where``)."""
+    system = get_system(system)
+    kinds = path_kinds(system, part)
+    current = path_of(sc, part)
+    table = dict(table)
+    name = table.pop("kind", None)
+    direction = table.pop("direction", None)
+    if name is not None:
+        if name not in kinds:
+            raise InputError(f"{where}kind = {name!r}: the {part} path of {system.name} is one of {list(kinds)}")
+        kind = kinds[name]
+        values = dict(kind.defaults[part])
+    else:
+        kind = kind_of(current, kinds)
+        if kind is None:
+            raise InputError(f"{where}the {part} path is a {type(current).__name__}, which has no parameters by "
+                             f"name; choose a kind ({list(kinds)})")  # fmt: skip
+        values = kind.values(current)
+        direction = direction if direction is not None else kind.direction(current)
+    if direction is None and kind.directed and name is not None:
+        direction = "ccw"
+    for k, v in table.items():
+        if kind.param(k) is None:
+            raise InputError(f"{where}{k!r}: a {kind.name} path has parameters "
+                             f"{[q.name for q in kind.params]}{' and direction' if kind.directed else ''}")  # fmt: skip
+        values[k] = v
+    path = kind.build(values, direction, where=f"{where}{kind.name} path: " if where else f"{part} {kind.name}: ")
+    task = dataclasses.replace(sc.task, **{_path_field(part): path})
+    return dataclasses.replace(sc, task=task)
+
+
+def _apply_path_keys(sc: Scenario, system: System, changes: dict) -> Scenario:
+    """Apply ``path.PART.PARAM`` overrides: {part: {param: value or {entry index: value}}}."""
+    for part, items in changes.items():
+        kind = kind_of(path_of(sc, part), path_kinds(system, part))
+        table = {}
+        for param, v in items.items():
+            if param == "s_max":
+                continue
+            if isinstance(v, dict):  # components of a vector
+                base = list(kind.values(path_of(sc, part))[param]) if kind and kind.param(param) else None
+                if base is None:
+                    raise InputError(f"path.{part}.{param}_N: {param!r} is not a vector parameter of the {part} path")
+                for i, x in v.items():
+                    if i >= len(base):
+                        raise InputError(f"path.{part}.{param}_{i + 1}: {param} has {len(base)} components")
+                    base[i] = x
+                v = base
+            table[param] = v
+        if table:
+            sc = set_path(sc, system, part, table, where=f"path.{part}: ")
+        if "s_max" in items:
+            if not hasattr(sc.task, "s_max") or part != "arm":
+                raise InputError(f"path.{part}.s_max: only the (nh,h) arm path has an end s_max")
+            sc = dataclasses.replace(sc, task=dataclasses.replace(sc.task, s_max=jnp.asarray(items["s_max"])))
+    return sc
+
+
+# --- measurement noise ----------------------------------------------------------------------------------
+def _sensor_names(system: System) -> tuple[str, ...]:
+    return system.q_names + system.zeta_names
+
+
+def _apply_noise(task, system: System, items: list) -> object:
+    """``task`` with its sensor changed by ``items`` [(Key, text, numbers)] (a zero sensor if it had none)."""
+    names = _sensor_names(system)
+    nq = len(system.q_names)
+    sensor = task.sensor
+    sigma = np.zeros(len(names)) if sensor is None else np.array(sensor.sigma, dtype=float)
+    bias = np.zeros(len(names)) if sensor is None else np.array(sensor.bias, dtype=float)
+    seed = 0.0 if sensor is None else float(sensor.seed)
+    blocks = {"q": slice(0, nq), "zeta": slice(nq, len(names))}
+    for k, text, nums in items:
+        if k.name == "seed":
+            if len(nums) != 1 or nums[0] != int(nums[0]) or not 0 <= nums[0] < SEED_LIMIT:
+                raise InputError(f"{text}: expected a whole number 0 <= seed < 2^24, got {nums}")
+            seed = nums[0]
+            continue
+        target = sigma if k.name.startswith("sigma") else bias
+        if k.item is not None:
+            if k.item not in names:
+                extra = " (a controller state: never measured)" if k.item in system.ctrl_names else ""
+                raise InputError(f"unknown key {text!r}: {k.item!r} is not a coordinate of q or zeta of "
+                                 f"{system.name}{extra}; expected one of {list(names)}")  # fmt: skip
+            if len(nums) != 1:
+                raise InputError(f"{text}: expected one number, got {nums}")
+            target[names.index(k.item)] = nums[0]
+        else:
+            sl = blocks[k.name.split("_")[1]]
+            n = sl.stop - sl.start
+            if len(nums) not in (1, n):
+                raise InputError(f"{text}: expected one number (every coordinate) or {n}, got {len(nums)}")
+            target[sl] = nums
+        if k.name.startswith("sigma") and np.any(sigma < 0):
+            raise InputError(f"{text}: standard deviations must be >= 0, got {nums}")
+    sensor = Sensor(seed=jnp.asarray(seed), sigma=jnp.asarray(sigma), bias=jnp.asarray(bias),
+                    sample=jnp.zeros(len(names)))  # fmt: skip
+    return dataclasses.replace(task, sensor=sensor)
 
 
 def _check_name(k: Key, system: System, sc: Scenario):
@@ -94,10 +238,26 @@ def _check_name(k: Key, system: System, sc: Scenario):
     if k.group == "x0" and k.name not in system.state_names:
         raise InputError(f"unknown key {k.text!r}: system {system.name} has no state entry {k.name!r}; "
                          f"state layout: {', '.join(system.state_names)}")  # fmt: skip
+    if k.group == "path":
+        path_kinds(system, k.part)  # the part exists
+        return
+    if k.group in ("plant", "nominal", "params") and k.name == "tau_max":
+        if k.group == "nominal":
+            raise InputError(f"{k.text!r}: the actuator limits are the plant's; the controller does not know them "
+                             "(use plant.tau_max)")  # fmt: skip
+        bad = [n for n in (k.item or "").split("+") if k.item is not None and n not in system.tau_names]
+        if bad:
+            raise InputError(f"unknown key {k.text!r}: system {system.name} has inputs {list(system.tau_names)} "
+                             "(several joined by +: plant.tau_max.tau_R+tau_L)")  # fmt: skip
+        return
     if k.group in ("gains", "plant", "nominal", "params"):
         target = sc.gains if k.group == "gains" else sc.plant
         allowed = leaf_names(target)
-        if k.name not in allowed or (k.entry is not None and np.ndim(getattr(target, k.name)) != 2):
+        if (
+            k.item is not None
+            or k.name not in allowed
+            or (k.entry is not None and np.ndim(getattr(target, k.name)) != 2)
+        ):
             what = "gain" if k.group == "gains" else "parameter"
             raise InputError(f"unknown key {k.text!r}: system {system.name} has no {what} {k.text.split('.', 1)[1]!r};"
                              f" expected one of {list(allowed)}")  # fmt: skip
@@ -120,16 +280,50 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
 
     ``overrides``: a mapping ``{"gains.K2": "10", ...}`` or a list of
     ``"KEY=VALUE"`` strings. Raises InputError naming the key for an unknown
-    group, name, or a malformed value.
+    group, name, or a malformed value. Order: ``path.*``, then ``x0.*``, then
+    ``init.*`` (placed on the new path), the rest in any order.
     """
     system = get_system(system)
     x0 = np.array(sc.x0, dtype=float)
     parts = {"gains": {}, "plant": {}, "nominal": {}}
     init, lam = {}, np.array(sc.gains.Lambda, dtype=float) if hasattr(sc.gains, "Lambda") else None
+    tau_max = np.array(sc.plant.tau_max, dtype=float)
+    paths: dict = {}
+    noise = []
+    pose_set = False
     for text, value in _pairs(overrides).items():
         k = parse_key(text)
         _check_name(k, system, sc)
-        nums = _numbers(text, value)
+        if k.group == "path" and k.name == "direction":
+            paths.setdefault(k.part, {})["direction"] = str(value).strip()
+            continue
+        nums = _numbers(text, value, allow_inf=k.name == "tau_max")  # a limit of inf: none
+        if k.group == "path":
+            if k.entry is not None:
+                if len(nums) != 1:
+                    raise InputError(f"{text}: expected one number, got {value!r}")
+                paths.setdefault(k.part, {}).setdefault(k.name, {})[k.entry] = nums[0]
+            else:
+                paths.setdefault(k.part, {})[k.name] = nums[0] if len(nums) == 1 else nums
+            continue
+        if k.group == "noise":
+            noise.append((k, text, nums))
+            continue
+        if k.name == "tau_max":
+            if k.item is not None:
+                if len(nums) != 1:
+                    raise InputError(f"{text}: expected one number, got {value!r}")
+                for name in k.item.split("+"):  # tau_R+tau_L: both wheels
+                    tau_max[system.tau_names.index(name)] = nums[0]
+            elif len(nums) in (1, len(system.tau_names)):
+                tau_max[:] = nums
+            else:
+                raise InputError(f"{text}: expected one number (every input) or {len(system.tau_names)} "
+                                 f"({', '.join(system.tau_names)}), got {len(nums)}")  # fmt: skip
+            if not np.all(tau_max > 0):
+                raise InputError(f"{text}: torque limits must be positive (inf: none), got {value!r}")
+            parts["plant"]["tau_max"] = parts["nominal"]["tau_max"] = jnp.asarray(tau_max)  # nominal mirrors it
+            continue
         if k.group == "gains" and k.name == "Lambda" and k.entry is None:
             parts["gains"]["Lambda"] = _lambda_matrix(text, nums)
             lam = np.array(parts["gains"]["Lambda"], dtype=float)
@@ -144,23 +338,33 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
             parts["gains"][k.name] = jnp.asarray(lam)
         elif k.group == "x0":
             x0[system.state_names.index(k.name)] = v
+            pose_set = pose_set or k.name in system.state_names[:3]
         else:
             for g in ("plant", "nominal") if k.group == "params" else (k.group,):
                 parts[g][k.name] = v
+    if paths:
+        sc = _apply_path_keys(sc, system, {p: paths[p] for p in PATH_PARTS if p in paths})
+    task = sc.task
     if init:
-        x0 = _platform_from_frenet(x0, sc.task.platform_path, init)
+        x0, margin = _platform_from_frenet(x0, task.platform_path, init)
+        task = dataclasses.replace(task, start_margin=jnp.asarray(margin))
+    elif pose_set:  # the start is a pose again, not a Frenet request
+        task = dataclasses.replace(task, start_margin=jnp.asarray(np.inf))
+    if noise:
+        task = _apply_noise(task, system, noise)
     return Scenario(
         x0=jnp.asarray(x0),
         gains=dataclasses.replace(sc.gains, **parts["gains"]),
         plant=dataclasses.replace(sc.plant, **parts["plant"]),
         nominal=dataclasses.replace(sc.nominal, **parts["nominal"]),
-        task=sc.task,
+        task=task,
     )
 
 
 def get_value(sc: Scenario, system: str | System, key: str) -> float:
     """The scalar ``key`` names in ``sc`` (a gain, a diagonal entry of Lambda, a state entry, a parameter,
-    a Frenet coordinate of the platform). InputError for an unknown key or a matrix (``gains.Lambda``)."""
+    a Frenet coordinate of the platform, a path number, an actuator limit, a noise level). InputError for an
+    unknown key or a matrix or vector (``gains.Lambda``, ``path.platform.center``: name one entry)."""
     system = get_system(system)
     k = parse_key(key)
     _check_name(k, system, sc)
@@ -169,12 +373,37 @@ def get_value(sc: Scenario, system: str | System, key: str) -> float:
     if k.group == "init":
         fr = frenet(sc.task.platform_path, jnp.asarray(sc.x0[:2]), jnp.asarray(sc.x0[2]))
         return float({"l": fr.l, "theta_err": fr.theta, "s": fr.s}[k.name])
-    obj = sc.gains if k.group == "gains" else sc.nominal if k.group == "nominal" else sc.plant
-    v = np.asarray(getattr(obj, k.name), dtype=float)
+    if k.group == "path":
+        path = path_of(sc, k.part)
+        obj = sc.task if k.name == "s_max" and k.part == "arm" else path
+        if k.name == "direction" or not hasattr(obj, k.name) or k.name == "clockwise":
+            raise InputError(f"{key}: not a number of the {k.part} path ({type(path).__name__})")
+        v = np.asarray(getattr(obj, k.name), dtype=float)
+    elif k.group == "noise":
+        sensor = sc.task.sensor
+        names = _sensor_names(system)
+        if k.item is None and k.name != "seed":
+            raise InputError(f"{key} is a block; name one coordinate (noise.sigma.NAME / noise.bias.NAME)")
+        if sensor is None:
+            return 0.0
+        if k.name == "seed":
+            return float(sensor.seed)
+        if k.item not in names:
+            raise InputError(f"unknown key {key!r}: expected one of {list(names)} after noise.{k.name}.")
+        return float(np.asarray(getattr(sensor, k.name))[names.index(k.item)])
+    else:
+        obj = sc.gains if k.group == "gains" else sc.nominal if k.group == "nominal" else sc.plant
+        v = np.asarray(getattr(obj, k.name), dtype=float)
+        if k.item is not None:
+            vals = {float(v[system.tau_names.index(n)]) for n in k.item.split("+")}
+            if len(vals) > 1:
+                raise InputError(f"{key}: the inputs it names have different limits {sorted(vals)}")
+            return vals.pop()
     if k.entry is not None:
-        return float(v[k.entry, k.entry])
+        return float(v[k.entry, k.entry] if v.ndim == 2 else v[k.entry])
     if v.ndim != 0:
-        raise InputError(f"{key} is a matrix; name one entry (gains.Lambda_1 / gains.Lambda_2)")
+        raise InputError(f"{key} is a {'matrix' if v.ndim == 2 else 'vector'}; name one entry (gains.Lambda_1, "
+                         "plant.tau_max.NAME, path.PART.PARAM_1, ...)")  # fmt: skip
     return float(v)
 
 

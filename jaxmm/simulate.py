@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _pytree
 from .diagnostics import Diagnostics
 from .errors import InputError
 from .fields import RHS_CHOICES, build_field, resolve_backend
@@ -38,6 +39,7 @@ from .models.lagrange import CORIOLIS_FACTORIZATIONS
 from .runtime import BACKENDS, Settings
 from .summaries import RK4_STABILITY_BOUND, SummaryConfig
 from .systems import MODES, System, get_system
+from .systems.base import measurement_error
 
 _ARGS = ("x0", "gains", "plant", "nominal", "task")
 
@@ -225,10 +227,19 @@ class Simulator:
     def prepare(self, x0=None, gains=None, plant=None, nominal=None, task=None):
         """Fill defaults (paper scenario; nominal defaults to plant), check shapes, cast dtypes.
 
+        The nominal parameters' ``tau_max`` is set to the plant's: the controller never reads the actuator limits,
+        and so an exact model with limits stays one model (one reduction). A task's sensor whose standard
+        deviations and biases are all zero (in every rollout) is dropped: that run is the noise-free one, bit for
+        bit. A task of another structure than the paper's (other path kinds, a sensor) is batched where its leaves
+        carry one axis more than their declared ranks (:func:`jaxmm._pytree.template`).
+
         Returns (args dict, in_axes tuple, batch size or None).
         """
         tmpl = self.templates()
-        given = dict(x0=x0, gains=gains, plant=plant, nominal=nominal if nominal is not None else plant, task=task)
+        nominal = nominal if nominal is not None else plant
+        if nominal is not None and hasattr(nominal, "tau_max"):
+            nominal = dataclasses.replace(nominal, tau_max=(plant if plant is not None else tmpl["plant"]).tau_max)
+        given = dict(x0=x0, gains=gains, plant=plant, nominal=nominal, task=_without_silent_sensor(task))
         args, axes, sizes = {}, [], {}
         for name in _ARGS:
             val = given[name] if given[name] is not None else tmpl[name]
@@ -244,9 +255,13 @@ class Simulator:
             else:
                 template = tmpl[name]
                 if name == "task" and _treedef(val) != _treedef(template) and type(val) is type(template):
-                    # another kind of path (a circle, a parametric curve): the task is then its own template,
-                    # shared by every rollout (its pytree structure is part of the compiled configuration)
-                    template = jax.tree_util.tree_map(np.asarray, val)
+                    # another kind of path (a circle, a parametric curve) or a sensor: its pytree structure is part
+                    # of the compiled configuration; its leaves' declared ranks tell whether it is batched (a user
+                    # curve without declared ranks is shared by every rollout)
+                    try:
+                        template = _pytree.template(val)
+                    except ValueError:
+                        template = jax.tree_util.tree_map(np.asarray, val)
                 size, val = _leaf_info(name, val, template)
             # NumPy, not jnp: converting on the host costs microseconds instead of a dispatch per leaf.
             args[name] = jax.tree_util.tree_map(lambda a: np.asarray(a, self.dtype), val)
@@ -279,8 +294,10 @@ class Simulator:
     # --- compiled core -------------------------------------------------------------
     def _single(self, field, x0, gains, plant, nominal, task):
         x = self.system.initial_state(x0, gains, nominal, task, self.mode)
+        noisy = getattr(task, "sensor", None) is not None
         return rollout(field, x, (gains, plant, nominal, task), dt=jnp.asarray(self.dt, self.dtype),
-                       n_save=self.n_save, save_every=self.save_every, **self._opts)  # fmt: skip
+                       n_save=self.n_save, save_every=self.save_every,
+                       perturb=with_measurement_error if noisy else None, **self._opts)  # fmt: skip
 
     def _batched(self, x0, gains, plant, nominal, task, field, in_axes, mesh=None):
         self.n_traces += 1
@@ -351,6 +368,22 @@ class Simulator:
         sig = lambda x, g, n, tk: self.system.signals(x, g, n, tk, self.coriolis)  # noqa: E731
         fn = jax.vmap(sig, in_axes=(0, None, None, None))  # over time
         return (fn if axes is None else jax.vmap(fn, in_axes=axes))(xs, gains, nominal, task)
+
+
+def with_measurement_error(args, step):
+    """The rollout's arguments for RK4 step ``step`` (:func:`jaxmm.integrate.rollout`'s ``perturb``): the task's
+    sensor carries that step's measurement error (:func:`jaxmm.systems.base.measurement_error`)."""
+    gains, plant, nominal, task = args
+    sensor = dataclasses.replace(task.sensor, sample=measurement_error(task.sensor, step))
+    return gains, plant, nominal, dataclasses.replace(task, sensor=sensor)
+
+
+def _without_silent_sensor(task):
+    """``task`` without its sensor where that adds nothing (every standard deviation and bias zero)."""
+    sensor = getattr(task, "sensor", None)
+    if sensor is None or np.any(np.asarray(sensor.sigma) != 0) or np.any(np.asarray(sensor.bias) != 0):
+        return task
+    return dataclasses.replace(task, sensor=None)
 
 
 def batch_sharding(batch_size: int | None):

@@ -3,8 +3,11 @@
 Carried alongside the state: path-following errors of the two subsystems
 (platform, arm; see ``StepInfo.errors``), their peaks and last exceedance of
 the tolerance, least-squares sums for the exponential convergence rate over
-the tail of the run, a count of steps where the paper's Lyapunov function
-increased, the largest |lambda dt| RK4 met, and the :class:`Diagnostics`.
+the tail of the run and the mean square error over it (the steady-state level,
+which is what is left when measurement noise keeps the errors from vanishing), a
+count of steps where the paper's Lyapunov function increased, the steps where
+each input was at its actuator limit, the largest |lambda dt| RK4 met, and the
+:class:`Diagnostics`.
 :func:`finalize` turns the accumulator into metrics and an outcome code.
 """
 
@@ -40,6 +43,7 @@ METRICS = {
     "peak_error": Metric(("subsystem",), "m, rad", "largest path-following error norm"),
     "settling_time": Metric(("subsystem",), "s", "last time the error was above tol (0: never)"),
     "rate": Metric(("subsystem",), "1/s", "exponential convergence rate over the tail (fit of log error)"),
+    "tail_rms_error": Metric(("subsystem",), "m, rad", "RMS of the error norm over the tail (steady-state level)"),
     "lyapunov_increase_fraction": Metric((), "1", "fraction of steps where the Lyapunov function increased"),
     "lyapunov_peak_increase": Metric((), "mixed", "largest one-step increase of the Lyapunov function"),
     "lyapunov0": Metric((), "mixed", "Lyapunov function at t = 0"),
@@ -47,6 +51,7 @@ METRICS = {
     "outcome": Metric((), "1", "outcome class (jaxmm.outcomes.OUTCOMES)", integer=True),
     "flags": Metric((), "1", "diagnostic flags met (bitmask, jaxmm.outcomes.FLAG_NAMES)", integer=True),
     "peak_tau": Metric(("tau",), "N m or N", "largest |input| applied"),
+    "saturation_fraction": Metric(("tau",), "1", "fraction of the time each input was held at its limit tau_max"),
     "max_kl_norm": Metric((), "1", "largest spectral norm of K_l (nh,nh) or J (nh,h)"),
     "min_rcond": Metric((), "1", "smallest reciprocal condition number of K_l (nh,nh) or J (nh,h)"),
     "min_margin_platform": Metric((), "1", "smallest 1 - c l of the platform"),
@@ -93,6 +98,9 @@ class Accumulator:
     max_lam_dt: jax.Array
     first_unresolved: jax.Array  # int32, first step with |lambda dt| > RK4_STABILITY_BOUND (-1: never)
     first_blowup: jax.Array  # int32, first step with an error > diverge_factor * max(initial error, tol) (-1: never)
+    tail_sq: jax.Array  # (2,) sum of error^2 over the tail
+    tail_n: jax.Array  # (2,) int32, samples in that sum
+    saturated: jax.Array  # (n_tau,) int32, evaluations where each input was clipped to its limit
 
 
 def init(n_tau: int, dtype) -> Accumulator:
@@ -103,6 +111,7 @@ def init(n_tau: int, dtype) -> Accumulator:
         lyap0=jnp.array(jnp.nan, dtype), lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
         lyap_peak_increase=jnp.array(-jnp.inf, dtype), max_lam_dt=jnp.zeros((), dtype),
         first_unresolved=jnp.array(-1, jnp.int32), first_blowup=jnp.array(-1, jnp.int32),
+        tail_sq=z2, tail_n=jnp.zeros(2, jnp.int32), saturated=jnp.zeros(n_tau, jnp.int32),
     )  # fmt: skip
 
 
@@ -110,7 +119,8 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
     """Fold the state at step index ``step`` (time step * dt) and its StepInfo into ``acc``."""
     err = info.errors
     t = jnp.asarray(step, err.dtype) * dt
-    in_fit = (t >= t_tail) & (err > cfg.log_floor) & jnp.isfinite(err)
+    in_tail = (t >= t_tail) & jnp.isfinite(err)
+    in_fit = in_tail & (err > cfg.log_floor)
     y = jnp.log(jnp.where(in_fit, err, 1.0))
     tt = jnp.where(in_fit, t - t_tail, 0.0)  # centred on the tail start: keeps the sums well scaled
     w = in_fit.astype(err.dtype)
@@ -135,6 +145,9 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
         max_lam_dt=jnp.fmax(acc.max_lam_dt, info.stiffness * dt),
         first_unresolved=first(acc.first_unresolved, unresolved),
         first_blowup=first(acc.first_blowup, blown),
+        tail_sq=acc.tail_sq + jnp.where(in_tail, err, 0.0) ** 2,
+        tail_n=acc.tail_n + in_tail.astype(jnp.int32),
+        saturated=acc.saturated + (info.saturated > 0).astype(jnp.int32),
     )
 
 
@@ -144,10 +157,13 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     Keys: ``initial_error``, ``final_error``, ``peak_error`` ((2,): platform, arm), ``settling_time`` (last time above
     tol; 0 if never; the horizon if still above at the end), ``rate`` (minus the
     least-squares slope of log error over the tail: the exponential
-    convergence rate, 1/s; NaN with fewer than 3 samples above the floor),
+    convergence rate, 1/s; NaN with fewer than 3 samples above the floor), ``tail_rms_error`` ((2,): the RMS
+    of the error norm over the same tail, the steady-state level; NaN without a finite sample),
     ``lyapunov_increase_fraction`` (of steps), ``lyapunov_peak_increase``,
     ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``outcome`` (code, see
-    :mod:`jaxmm.outcomes`), plus the diagnostics' fields: the entries of :data:`METRICS`, in order.
+    :mod:`jaxmm.outcomes`), plus the diagnostics' fields and ``saturation_fraction`` ((n_tau,): the fraction
+    of the n_steps + 1 evaluations, each step's start and the end, where the input was at its limit): the entries
+    of :data:`METRICS`, in order.
     """
     n, s1, s2, sy, sty = (acc.ls[i] for i in range(5))
     denom = n * s2 - s1**2
@@ -155,6 +171,8 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     rate = jnp.where((n >= 3) & (denom > 0), -slope, jnp.nan)
     settled_at = jnp.where(acc.last_above < 0, 0.0, (acc.last_above + 1).astype(acc.err_final.dtype) * dt)
     settling = jnp.where(acc.last_above >= n_steps, n_steps * dt, jnp.minimum(settled_at, n_steps * dt))
+    dtype = acc.err_final.dtype
+    tail_rms = jnp.where(acc.tail_n > 0, jnp.sqrt(acc.tail_sq / jnp.maximum(acc.tail_n, 1).astype(dtype)), jnp.nan)
     d = acc.diag
     converged = jnp.all(acc.err_final <= cfg.tol)
     blown = ~jnp.all(jnp.isfinite(acc.err_final)) | jnp.any(
@@ -187,8 +205,9 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     ).astype(jnp.int32)
     return dict(
         initial_error=acc.err0, final_error=acc.err_final, peak_error=acc.err_peak, settling_time=settling, rate=rate,
-        lyapunov_increase_fraction=acc.lyap_increases.astype(acc.err_final.dtype) / max(n_steps, 1),
+        tail_rms_error=tail_rms, lyapunov_increase_fraction=acc.lyap_increases.astype(dtype) / max(n_steps, 1),
         lyapunov_peak_increase=acc.lyap_peak_increase, lyapunov0=acc.lyap0, max_lam_dt=acc.max_lam_dt, outcome=outcome,
-        flags=d.flags, peak_tau=d.peak_tau, max_kl_norm=d.max_kl_norm, min_rcond=d.min_rcond,
+        flags=d.flags, peak_tau=d.peak_tau, saturation_fraction=acc.saturated.astype(dtype) / (n_steps + 1),
+        max_kl_norm=d.max_kl_norm, min_rcond=d.min_rcond,
         min_margin_platform=d.min_margin_platform, min_margin_arm=d.min_margin_arm,
     )  # fmt: skip

@@ -90,7 +90,7 @@ def parse_tables(text: str) -> dict[str, list[dict[str, str]]]:
 
 _BINOPS = {ast.Add: lambda a, b: a + b, ast.Sub: lambda a, b: a - b, ast.Mult: lambda a, b: a * b,
            ast.Div: lambda a, b: a / b, ast.Pow: lambda a, b: a**b}  # fmt: skip
-_NAMES = {"pi": math.pi, "true": True, "false": False}
+_NAMES = {"pi": math.pi, "inf": math.inf, "true": True, "false": False}
 _FUNCS = {"sqrt": math.sqrt, "diag": lambda *v: np.diag(v)}
 
 
@@ -265,6 +265,8 @@ def test_task_tables_match_paper_task(name):
             np.testing.assert_allclose(got, got.mean(), rtol=0, atol=0, err_msg=f"{field} is not constant")
         elif isinstance(value, bool):
             assert parse_value(cell) is value, f"table {key!r}, {field}: documented {cell!r}, code {value}"
+        elif value is None:  # an optional part of the task that the paper scenario leaves out
+            assert cell == "none", f"table {key!r}, {field}: documented {cell!r}, code None"
         else:
             _assert_value(key, field, cell, value)
 

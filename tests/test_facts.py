@@ -25,8 +25,8 @@ def test_metrics_table_is_what_finalize_returns():
         for name, m in summaries.METRICS.items():
             assert out[name].shape == tuple(sizes[d] for d in m.dims), name
             assert jnp.issubdtype(out[name].dtype, jnp.integer) == m.integer, name
-    # the store holds exactly the metrics plus its own two per-run variables
-    assert set(VARIABLES) == set(summaries.METRICS) | {"dt", "conditions_violated"}
+    # the store holds exactly the metrics plus its own per-run variables
+    assert set(VARIABLES) == set(summaries.METRICS) | {"dt", "conditions_violated", "start_margin"}
 
 
 def test_outcome_and_flag_tables():

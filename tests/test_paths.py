@@ -9,7 +9,22 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from jaxmm.paths import Circle, Line, ParametricCurve, SpatialCurve, SpatialLine, frenet, wrap_angle
+from jaxmm.errors import InputError
+from jaxmm.paths import (
+    PLANAR_KINDS,
+    SPATIAL_KINDS,
+    Circle,
+    Ellipse,
+    Line,
+    ParametricCurve,
+    Sinusoid,
+    SpatialCircle,
+    SpatialCurve,
+    SpatialLine,
+    frenet,
+    kind_of,
+    wrap_angle,
+)
 
 HYP = settings(max_examples=60, deadline=None, derandomize=True)
 # Frenet quantities are closed-form (Line, Circle) or Newton-converged (ParametricCurve) float64
@@ -304,3 +319,180 @@ def test_spatial_curve_tangent(s):
     np.testing.assert_allclose(helix.position(jnp.array(s)), [np.cos(2 * s), np.sin(2 * s), 0.5 * s], atol=1e-15)
     # forward-mode derivative of elementary functions: rounding only
     np.testing.assert_allclose(helix.tangent(jnp.array(s)), [-2 * np.sin(2 * s), 2 * np.cos(2 * s), 0.5], atol=1e-14)
+
+
+# --------------------------------------------------------------------------------------------------
+# The generatable kinds of issue 14: Ellipse, Sinusoid (Newton projection of fixed size), SpatialCircle,
+# and the registry sweep files and the CLI choose them from
+# --------------------------------------------------------------------------------------------------
+ELLIPSES = {
+    "ellipse ccw": Ellipse(center=jnp.array([1.0, -0.5]), a=jnp.array(3.0), b=jnp.array(1.5), angle=jnp.array(0.4)),
+    "ellipse cw, thin": Ellipse(
+        center=jnp.array([-2.0, 1.0]), a=jnp.array(2.5), b=jnp.array(0.8), angle=jnp.array(-1.1), clockwise=True
+    ),  # fmt: skip
+}
+SINUSOIDS = {
+    "sinusoid": Sinusoid(
+        point=jnp.array([0.5, -1.0]), angle=jnp.array(0.3), amplitude=jnp.array(1.0), wavelength=jnp.array(12.0)
+    ),  # fmt: skip
+    "sinusoid, steep": Sinusoid(
+        point=jnp.zeros(2), angle=jnp.array(2.0), amplitude=jnp.array(0.8), wavelength=jnp.array(3.0)
+    ),  # fmt: skip
+}
+NEW_KINDS = {**ELLIPSES, **SINUSOIDS}
+
+
+def _autodiff_twin(path):
+    """The same curve as a ParametricCurve: tangent angle and curvature by autodiff of its position (an independent
+    reference for the closed forms), projection by grid search and Newton."""
+    lo, hi = (-np.pi, np.pi) if isinstance(path, Ellipse) else (-12.0, 12.0)
+    return ParametricCurve(fn=path.position, lo=jnp.array(lo), hi=jnp.array(hi), n_grid=4097)
+
+
+def _foot_points(path, n, seed):
+    """(s, point on the normal at s, offset) with |offset| below half the local radius of curvature (and 1 m)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        s = rng.uniform(-2.8, 2.8) if isinstance(path, Ellipse) else rng.uniform(-6.0, 6.0)
+        c = float(path.curvature(jnp.array(s)))
+        th = float(path.tangent_angle(jnp.array(s)))
+        off = rng.uniform(-1, 1) * min(0.5 / max(abs(c), 1e-9), 1.0)
+        p = np.asarray(path.position(jnp.array(s))) + off * np.array([-np.sin(th), np.cos(th)])
+        out.append((s, p, off))
+    return out
+
+
+@pytest.mark.parametrize("name", list(NEW_KINDS))
+def test_new_kinds_tangent_and_curvature_against_autodiff_and_finite_differences(name):
+    path = NEW_KINDS[name]
+    twin = _autodiff_twin(path)
+    h = 1e-5
+    for s in np.linspace(-2.9, 2.9, 23):
+        s_ = jnp.array(s)
+        # closed form against forward-mode autodiff of the position: rounding
+        dth = float(path.tangent_angle(s_) - twin.tangent_angle(s_))
+        assert abs(np.angle(np.exp(1j * dth))) < 1e-12
+        np.testing.assert_allclose(path.curvature(s_), twin.curvature(s_), rtol=1e-12, atol=1e-12)
+        # ... and against central differences of the position (tangent) and of the tangent angle over arc length
+        # (curvature): O(h^2) ~ 1e-10 relative
+        d = np.asarray(path.position(jnp.array(s + h)) - path.position(jnp.array(s - h))) / (2 * h)
+        assert abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - float(path.tangent_angle(s_)))))) < 1e-8
+        turn = np.angle(np.exp(1j * float(path.tangent_angle(jnp.array(s + h)) - path.tangent_angle(jnp.array(s - h)))))
+        np.testing.assert_allclose(turn / (2 * h) / np.hypot(*d), path.curvature(s_), rtol=1e-7, atol=1e-8)
+
+
+def test_ellipse_of_equal_axes_is_the_circle():
+    R = 1.7
+    for cw in (False, True):
+        e = Ellipse(center=jnp.array([0.3, -0.2]), a=jnp.array(R), b=jnp.array(R), angle=jnp.array(0.0), clockwise=cw)
+        c = Circle(center=jnp.array([0.3, -0.2]), radius=jnp.array(R), phase=jnp.array(0.0), clockwise=cw)
+        for alpha, ratio, heading in ((0.4, 0.5, 1.0), (-2.0, 1.6, -2.5), (2.9, 0.2, 0.0)):
+            p = jnp.array([0.3 + ratio * R * np.cos(alpha), -0.2 + ratio * R * np.sin(alpha)])
+            fe, fc = _frenet(e, p, jnp.array(heading)), _frenet(c, p, jnp.array(heading))
+            for k in ("l", "theta", "c", "margin"):
+                np.testing.assert_allclose(getattr(fe, k), getattr(fc, k), rtol=0, atol=TOL, err_msg=k)
+            np.testing.assert_allclose(fe.s * R, fc.s, rtol=0, atol=TOL)  # the parameter angle: s = arc length / R
+
+
+@pytest.mark.parametrize("name", list(NEW_KINDS))
+def test_new_kinds_frenet_coordinates_of_points_on_the_normals(name):
+    """A point built at offset l on the normal at s, whose nearest curve point is that foot point (a dense
+    brute-force search says so), has Frenet coordinates (s, l, theta - theta_r(s)), c(s), 1 - c l: the fixed-size
+    projection converges to the foot point, to rounding. Any other point gets the brute-force nearest distance."""
+    path = NEW_KINDS[name]
+    lo, hi = (-np.pi, np.pi) if isinstance(path, Ellipse) else (-30.0, 30.0)
+    grid = np.linspace(lo, hi, 600_001)
+    dense = np.asarray(jax.vmap(path.position)(jnp.asarray(grid)))
+    n_feet = 0
+    for s, p, off in _foot_points(path, 30, seed=len(name)):
+        heading = 0.7
+        fr = _frenet(path, jnp.asarray(p), jnp.array(heading))
+        dist = np.sqrt(np.min(np.sum((dense - p) ** 2, axis=1)))
+        # the nearest distance, whichever point it is: the grid's spacing e is below 1.2e-4 m, so its distance
+        # exceeds the true one by less than e^2 / (2 dist)
+        np.testing.assert_allclose(abs(float(fr.l)), dist, rtol=0, atol=1e-9 + 1e-8 / dist)
+        if dist < abs(off) - 1e-6:
+            continue  # the normal at s crosses the medial axis before reaching p: another point is nearer
+        n_feet += 1
+        c = float(path.curvature(jnp.array(s)))
+        th_r = float(path.tangent_angle(jnp.array(s)))
+        _assert_frenet(fr, off, _wrap_ref(heading - th_r), s, c, 1.0 - c * off, tol=1e-10)
+    assert n_feet >= 20
+
+
+@pytest.mark.parametrize("name", list(NEW_KINDS))
+def test_new_kinds_projection_derivatives_against_finite_differences(name):
+    """The controllers differentiate the Frenet coordinates once (Samson, the reference's rate) and twice (the
+    (nh,nh) arm: K_l, then its rate): the implicit-function derivatives against central differences."""
+    path = NEW_KINDS[name]
+    h = 1e-6
+    for _, p, _ in _foot_points(path, 6, seed=3):
+        p = jnp.asarray(p)
+        J = np.asarray(_jac(path, p, jnp.array(0.2)))
+        H = np.asarray(_hess(path, p, jnp.array(0.2)))
+        for i in range(2):
+            e = np.zeros(2)
+            e[i] = h
+            fd = (np.asarray(_vec(path, p + e, 0.2)) - np.asarray(_vec(path, p - e, 0.2))) / (2 * h)
+            np.testing.assert_allclose(J[:, i], fd, rtol=1e-6, atol=1e-7)
+            jp, jm = np.asarray(_jac(path, p + e, jnp.array(0.2))), np.asarray(_jac(path, p - e, jnp.array(0.2)))
+            fd2 = (jp - jm) / (2 * h)
+            np.testing.assert_allclose(H[:, :, i], fd2, rtol=1e-5, atol=1e-6)
+
+
+def test_projection_derivative_in_the_path_numbers():
+    """ds/d(path number) is the implicit-function one too (a tuner may differentiate through the path)."""
+    e = ELLIPSES["ellipse ccw"]
+    p = jnp.array([3.0, 1.2])
+
+    def s_of(b):
+        return frenet(Ellipse(center=e.center, a=e.a, b=b, angle=e.angle), p, 0.0).l
+
+    h = 1e-6
+    fd = (s_of(e.b + h) - s_of(e.b - h)) / (2 * h)
+    np.testing.assert_allclose(jax.grad(s_of)(e.b), fd, rtol=1e-6)
+
+
+def test_spatial_circle():
+    u, w = jnp.array([0.0, 0.6, 0.8]), jnp.array([1.0, 0.0, 0.0])
+    c = SpatialCircle(center=jnp.array([0.4, 0.1, 0.5]), radius=jnp.array(0.2), u=u, w=w)
+    for s in (0.0, 0.1, -0.35, 1.0):
+        a = s / 0.2
+        want = np.array([0.4, 0.1, 0.5]) + 0.2 * (np.cos(a) * np.asarray(u) + np.sin(a) * np.asarray(w))
+        np.testing.assert_allclose(c.position(jnp.array(s)), want, atol=1e-15)
+        np.testing.assert_allclose(c.tangent(jnp.array(s)), jax.jacfwd(c.position)(jnp.array(s)), atol=1e-14)
+        np.testing.assert_allclose(np.linalg.norm(c.tangent(jnp.array(s))), 1.0, atol=1e-15)  # s is arc length
+
+
+def test_registry_builds_every_kind_with_its_defaults():
+    for kinds, parts in ((PLANAR_KINDS, ("platform", "arm")), (SPATIAL_KINDS, ("arm",))):
+        for kind in kinds.values():
+            for part in parts:
+                path = kind.build(kind.defaults[part], "cw" if kind.directed else None)
+                assert type(path) is kind.cls and kind_of(path, kinds) is kind
+                assert kind.values(path) == {k: (tuple(v) if isinstance(v, tuple) else v)
+                                             for k, v in kind.defaults[part].items()}  # fmt: skip
+                assert kind.direction(path) == ("cw" if kind.directed else None)
+
+
+@pytest.mark.parametrize(
+    "kind,values,direction,words",
+    [("circle", dict(center=(0, 0), radius=-1.0, phase=0.0), None, "radius must be positive"),
+     ("circle", dict(center=(0, 0), radius=1.0), None, "needs phase"),
+     ("circle", dict(center=(0, 0, 1), radius=1.0, phase=0.0), None, "expected 2 numbers"),
+     ("circle", dict(center=(0, 0), radius=1.0, phase=0.0), "up", "direction must be one of"),
+     ("line", dict(point=(0, 0), angle=0.0), "cw", "has no direction"),
+     ("sinusoid", dict(point=(0, 0), angle=0.0, amplitude=1.0, wavelength=0.0), None, "wavelength must be positive"),
+     ("ellipse", dict(center=(0, 0), a=1.0, b=float("nan"), angle=0.0), None, "finite"),
+     ("ellipse", dict(center=(0, 0), a=1.0, b=1.0, angle=0.0, r=1.0), None, "no parameter 'r'")],
+)  # fmt: skip
+def test_registry_refuses_bad_numbers(kind, values, direction, words):
+    with pytest.raises(InputError, match=words):
+        PLANAR_KINDS[kind].build(values, direction)
+
+
+def test_spatial_circle_axes_must_be_orthonormal():
+    k = SPATIAL_KINDS["circle"]
+    with pytest.raises(InputError, match="orthonormal"):
+        k.build(dict(center=(0, 0, 0), radius=0.1, u=(1, 0, 0), w=(0.5, 0.5, 0)))

@@ -33,7 +33,11 @@ def add_parser(sub):
         "(after the paper's Figs. 6-14) and run.json into --out.",
         epilog="--set keys: gains.NAME (gains.Lambda takes 1, 2 or 4 numbers), x0.NAME (a state entry), "
         "plant.NAME, nominal.NAME, params.NAME (plant and nominal), init.l / init.theta_err / init.s (the "
-        "platform's start in Frenet coordinates). Example: --set gains.K2=10 --set x0.th1=0.2",
+        "platform's start in Frenet coordinates), path.PART.PARAM (a number of the path --path chose, "
+        "path.platform.radius=3, path.platform.center=0,4, path.platform.direction=cw), plant.tau_max (actuator "
+        "limits: one number or one per input) / plant.tau_max.NAME, noise.sigma.NAME / noise.bias.NAME (measurement "
+        "noise on one coordinate of q or zeta), noise.sigma_q, noise.sigma_zeta, noise.seed. Example: --set "
+        "gains.K2=10 --set x0.th1=0.2; --path platform=circle --set path.platform.radius=4 --set init.l=0.5",
     )
     p.add_argument(
         "--system",
@@ -62,6 +66,15 @@ def add_parser(sub):
     p.add_argument("--coriolis", default="christoffel", choices=CORIOLIS_FACTORIZATIONS, help="Coriolis factorization")
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario value; repeatable"
+    )
+    p.add_argument(
+        "--path",
+        action="append",
+        default=[],
+        metavar="PART=KIND",
+        help="choose a desired path's kind, with its default numbers (then --set path.PART.PARAM=...): "
+        "platform=line|circle|ellipse|sinusoid; arm: the same for nhnh (in the X_b Z_b plane), line|circle "
+        "(in space) for nhh; repeatable",
     )
     p.add_argument(
         "--reference",
@@ -114,6 +127,8 @@ def _summary_dict(res) -> dict:
             continue
         if METRICS[key].dims == ("subsystem",):
             out[key] = dict(zip(SUBSYSTEMS, json_safe(value), strict=True))
+        elif METRICS[key].dims == ("tau",):
+            out[key] = dict(zip(res.system.tau_names, json_safe(value), strict=True))
         else:
             out[key] = json_safe(value)
     out["outcome_code"] = out["outcome"]
@@ -160,17 +175,19 @@ def _desired_platform_xy(path, s_values):
 
 def _title(args) -> str:
     text = f"{SYSTEM_KINDS.get(args.system, args.system)} {args.system}, {args.mode}, scenario {args.scenario}"
-    if args.set:
-        sets = ", ".join(args.set)
-        text += f" + {sets}" if len(sets) <= 60 else f" + {len(args.set)} overrides"
+    given = [*args.path, *args.set]
+    if given:
+        sets = ", ".join(given)
+        text += f" + {sets}" if len(sets) <= 60 else f" + {len(given)} overrides"
     return text
 
 
 def run(args, ctx) -> int:
     import numpy as np
 
+    from ..errors import InputError
     from ..io import json_safe, provenance, write_atomic, write_json_atomic
-    from ..scenarios import apply_overrides, scenario
+    from ..scenarios import apply_overrides, path_summary, scenario, set_path
     from ..simulate import Simulator
     from ..systems import get_system
 
@@ -179,7 +196,13 @@ def run(args, ctx) -> int:
     positive("--dt", args.dt)
     positive("--save-dt", args.save_dt)
     system = get_system(args.system)
-    sc = apply_overrides(scenario(system, args.scenario), system, args.set)
+    sc = scenario(system, args.scenario)
+    for item in args.path:
+        part, eq, kind = (t.strip() for t in item.partition("="))
+        if not eq or not kind:
+            raise InputError(f"--path {item!r}: expected PART=KIND, e.g. platform=circle")
+        sc = set_path(sc, system, part, {"kind": kind}, where=f"--path {item}: ")
+    sc = apply_overrides(sc, system, args.set)
     sim = Simulator(
         system,
         t_final=args.t_final,
@@ -197,7 +220,7 @@ def run(args, ctx) -> int:
 
     ctx.say(
         f"{system.name} ({system.description}), {args.mode} mode, scenario {args.scenario}"
-        + (f" with {', '.join(args.set)}" if args.set else "")
+        + (f" with {', '.join(args.path + args.set)}" if args.set or args.path else "")
         + f"; {sim.n_steps} RK4 steps of {sim.dt:.6g} s to t = {sim.t_final:g} s, saving every "
         f"{sim.save_every * sim.dt:.6g} s; Coriolis {args.coriolis}; right-hand side {sim.rhs_kind}"
     )
@@ -255,6 +278,9 @@ def run(args, ctx) -> int:
         "mode": args.mode,
         "scenario": args.scenario,
         "overrides": list(args.set),
+        "paths": path_summary(system, sc.task),
+        "start_margin": json_safe(sc.task.start_margin),  # 1 - c l of a start requested with init.* (null: a pose)
+        "sensor": json_safe(sc.task.sensor),  # measurement noise (null: none)
         "coriolis": args.coriolis,
         "rhs": res.field_kind,  # what evaluated the right-hand side: "generated (c)", "reference", ...
         "t_final": sim.t_final,

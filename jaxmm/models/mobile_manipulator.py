@@ -32,7 +32,7 @@ class PlatformParams:
 
 @frozen
 class RTRParams(PlatformParams):
-    """Physical parameters of the unicycle + RTR arm, (nh,h). SI units."""
+    """Physical parameters of the unicycle + RTR arm, (nh,h), and its actuators' limits ``tau_max``. SI units."""
 
     l2: float = 0.3
     l3: float = 0.2
@@ -41,6 +41,13 @@ class RTRParams(PlatformParams):
     m3: float = 0.5
     I1: float = 0.01
     g: float = 9.81
+    # (5,) actuator saturation limits |tau_i| <= tau_max_i (N m; N for f_2); default +inf: none. A plant
+    # property: the controller never reads it (a controller-nominal copy only mirrors the plant's).
+    tau_max: object = None
+
+    def __post_init__(self):
+        if self.tau_max is None:
+            object.__setattr__(self, "tau_max", jnp.full(5, jnp.inf))
 
 
 @frozen
@@ -48,7 +55,7 @@ class PendulumParams(PlatformParams):
     """Physical parameters of the unicycle + nonholonomic 3-pendulum, (nh,nh). SI units.
 
     ``a2``, ``a3`` are the Nakamura gear ratios (paper (4)); ``I_w`` is the
-    input wheel's inertia, reflected motor inertia included.
+    input wheel's inertia, reflected motor inertia included; ``tau_max`` the actuators' limits.
     """
 
     l1: float = 0.6
@@ -61,6 +68,12 @@ class PendulumParams(PlatformParams):
     a3: float = 0.2
     I_w: float = 0.05
     g: float = 9.81
+    # (4,) actuator saturation limits |tau_i| <= tau_max_i (N m); default +inf: none (see RTRParams.tau_max)
+    tau_max: object = None
+
+    def __post_init__(self):
+        if self.tau_max is None:
+            object.__setattr__(self, "tau_max", jnp.full(4, jnp.inf))
 
 
 class RTRMobileManipulator:

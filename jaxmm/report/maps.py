@@ -72,6 +72,33 @@ def is_initial(key: str) -> bool:
     return parse_key(key).group in ("x0", "init")
 
 
+def is_limit(key: str) -> bool:
+    """An actuator-limit axis (``plant.tau_max.NAME``, ``plant.tau_max``)."""
+    return parse_key(key).name == "tau_max"
+
+
+def is_scenario(key: str) -> bool:
+    """An axis of the scenario rather than of the gains or the start: a path number, a limit, a noise level."""
+    k = parse_key(key)
+    return k.group in ("path", "noise") or k.name == "tau_max"
+
+
+def has_limits(ds) -> bool:
+    return bool(int(ds.attrs.get("limits", 0))) or any(is_limit(d) for d in grid_dims(ds))
+
+
+def has_noise(ds) -> bool:
+    return bool(int(ds.attrs.get("noise", 0)))
+
+
+def path_info(ds, part: str = "platform") -> dict:
+    """The store's description of a path (kind, direction, baseline numbers); {} where unknown."""
+    try:
+        return dict(json.loads(ds.attrs["paths"]).get(part, {}))
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return {}
+
+
 def outcome_names(ds) -> list[str]:
     """The outcome words the store recorded (its own table: a store written by another version keeps them)."""
     try:
@@ -118,6 +145,11 @@ def key_unit(key: str, system: str = "") -> str:
     group, name = k.group, k.name
     if group == "init":
         return {"l": "m", "s": "m", "theta_err": "rad"}.get(name, "")
+    if group == "path":
+        return {"radius": "m", "a": "m", "b": "m", "amplitude": "m", "wavelength": "m", "center": "m", "point": "m",
+                "angle": "rad", "phase": "rad", "s_max": "m"}.get(name, "")  # fmt: skip
+    if name == "tau_max":
+        return "N" if k.item == "f_2" else "N m"
     if group == "x0":
         if name in ("x", "y", "s"):
             return "m"
@@ -187,8 +219,15 @@ def run_metrics(ds):
     if "subsystem" in settling.dims:
         settling = settling.max("subsystem", skipna=False)
     torque = ds["peak_tau"].max("tau", skipna=True) if "tau" in ds["peak_tau"].dims else ds["peak_tau"]
-    out = xr.Dataset(dict(rate=rate, settling=settling, torque=torque, converged=ds["outcome"] == CONVERGED,
-                          outcome=ds["outcome"], lyapunov0=ds["lyapunov0"]))  # fmt: skip
+    data = dict(rate=rate, settling=settling, torque=torque, converged=ds["outcome"] == CONVERGED,
+                outcome=ds["outcome"], lyapunov0=ds["lyapunov0"])  # fmt: skip
+    if "tail_rms_error" in ds:  # the larger steady-state error level of the two subsystems
+        steady = ds["tail_rms_error"]
+        data["steady"] = steady.max("subsystem", skipna=True) if "subsystem" in steady.dims else steady
+    if "saturation_fraction" in ds:  # the most saturated input's fraction of the time at its limit
+        sat = ds["saturation_fraction"]
+        data["saturation"] = sat.max("tau", skipna=True) if "tau" in sat.dims else sat
+    out = xr.Dataset(data)
     return out.drop_vars([c for c in out.coords if c in LABEL_DIMS], errors="ignore")
 
 
@@ -207,6 +246,9 @@ def unit_metrics(ds):
         agg = m[["rate"]].min(SAMPLE, skipna=True)
         agg["settling"] = m["settling"].max(SAMPLE, skipna=False)
         agg["torque"] = m["torque"].max(SAMPLE, skipna=False)
+        for name in ("steady", "saturation"):
+            if name in m:
+                agg[name] = m[name].max(SAMPLE, skipna=True)
         agg["converged"] = m["converged"].all(SAMPLE)
         agg["n_converged"] = m["converged"].sum(SAMPLE)
         agg["n"] = m["converged"].count(SAMPLE)
@@ -361,6 +403,58 @@ def best_rows(coords: dict, values: dict) -> list[dict]:
     return out
 
 
+def nice_levels(lo: float, hi: float, at_most: int = 8) -> list[float]:
+    """Round values 1, 2, 5 x 10^k from the largest one <= ``lo`` to the smallest one >= ``hi`` (at most ``at_most``,
+    thinned evenly, ``hi``'s kept); [] unless 0 < lo <= hi are finite."""
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        return []
+    levels = []
+    for k in range(math.floor(math.log10(lo)) - 1, math.ceil(math.log10(hi)) + 1):
+        levels += [m * 10.0**k for m in (1, 2, 5)]
+    first = max((v for v in levels if v <= lo), default=levels[0])
+    last = min(v for v in levels if v >= hi)
+    levels = [v for v in levels if first <= v <= last]
+    if len(levels) > at_most:
+        idx = np.unique(np.round(np.linspace(0, len(levels) - 1, at_most)).astype(int))
+        levels = [levels[i] for i in idx]
+    return levels
+
+
+def limit_rows(coords: dict, values: dict) -> tuple[list[dict], str | None]:
+    """ "Best gains under this limit": per actuator limit, the converged unit with the highest rate (first on ties).
+
+    With an actuator-limit axis (``plant.tau_max.NAME`` / ``plant.tau_max``; the first one): one row per value of
+    that axis, among the units simulated under it (their torques were clipped there); returns (rows, that key).
+    Without one: one row per round limit T (:func:`nice_levels` over the converged units' peak inputs), among the
+    units whose peak input stayed at or below T (they would have run unchanged under it); returns (rows, None).
+    Rows: ``limit``, ``index`` (into the flattened units; None where none qualifies), ``n`` (candidates).
+    """
+    conv = np.asarray(values["converged"], bool)
+    rate, torque = np.asarray(values["rate"], float), np.asarray(values["torque"], float)
+    ok = conv & np.isfinite(rate)
+    keys = [k for k in coords if k != SAMPLE and is_limit(k)]
+
+    def best(mask):
+        if not mask.any():
+            return None
+        return int(np.argmax(np.where(mask, rate, -np.inf)))
+
+    rows = []
+    if keys:
+        lim = np.asarray(coords[keys[0]], float)
+        for value in np.unique(lim):
+            mask = ok & (lim == value)
+            rows.append(dict(limit=float(value), index=best(mask), n=int(mask.sum())))
+        return rows, keys[0]
+    fin = ok & np.isfinite(torque)
+    if not fin.any():
+        return [], None
+    for value in nice_levels(float(torque[fin].min()), float(torque[fin].max())):
+        mask = fin & (torque <= value)
+        rows.append(dict(limit=value, index=best(mask), n=int(mask.sum())))
+    return rows, None
+
+
 def kmax(ds) -> float:
     """The largest ||K_l|| met in the sweep (empirical Kmax of Theorem 2); NaN if none is finite.
 
@@ -448,6 +542,7 @@ def facet_layout(ds, plot_dims) -> tuple[list[tuple[dict, str]], list[str]]:
     Returns ([(isel dict, panel label)], notes); samples are left to the caller.
     """
     others = [d for d in grid_dims(ds) if d not in plot_dims]
+    others.sort(key=lambda d: not is_limit(d))  # under limits next to unlimited: an actuator-limit axis facets first
     notes = [f"{d} fixed at its first value {fmt(ds[d].values[0])}" for d in others[1:]]
     base = {d: 0 for d in others[1:]}
     if not others:
@@ -460,8 +555,27 @@ def facet_layout(ds, plot_dims) -> tuple[list[tuple[dict, str]], list[str]]:
     return [({**base, facet: i}, f"{facet} = {fmt(ds[facet].values[i])}") for i in range(m)], notes
 
 
+def positions(values, log: bool) -> np.ndarray:
+    """Where axis values are drawn: as they are, except +inf (an actuator limit's "none"), drawn one step beyond
+    the largest finite value (the axis's own mean step: a ratio on a log axis) and labelled "inf"."""
+    v = np.array(values, dtype=float)
+    inf = np.isposinf(v)
+    if not inf.any():
+        return v
+    fin = np.unique(v[np.isfinite(v)])
+    if not fin.size:
+        v[inf] = 1.0
+    elif log and fin.size > 1 and fin[0] > 0:
+        v[inf] = fin[-1] * (fin[-1] / fin[0]) ** (1.0 / (fin.size - 1))
+    elif log:
+        v[inf] = fin[-1] * 3.0
+    else:
+        v[inf] = fin[-1] + ((fin[-1] - fin[0]) / (fin.size - 1) if fin.size > 1 else max(abs(fin[-1]), 1.0))
+    return v
+
+
 def _edges(values, log: bool) -> np.ndarray:
-    v = np.asarray(values, float)
+    v = positions(values, log)
     if log:
         return np.exp(_edges(np.log(v), False))
     if v.size == 1:
@@ -570,20 +684,61 @@ def value_ticks(ax, which: str, values, log: bool):
     if v.size > 12:
         return
     axis = ax.xaxis if which == "x" else ax.yaxis
-    axis.set_ticks(v, labels=[tick_label(x) for x in v])
+    axis.set_ticks(positions(v, log), labels=[tick_label(x) for x in v])
     if log:
         axis.set_minor_locator(NullLocator())
 
 
+FRENET_STYLE = dict(color="k", ls="--", lw=1.8)
+RADIUS_KEY = "path.platform.radius"
+
+
+def _draw_frenet_bound(ax, ds, xdim: str, ydim: str, sel: dict, xe, ye):
+    """Draw the Frenet validity bound of the platform's start, 1 - c l = 0, on an ROA map; its legend label, or None.
+
+    On a circle (the store's ``paths`` attribute) over ``init.l`` and the radius it is l = 1/c = +R (direction ccw:
+    the left normal points inwards) or -R (cw), exactly; with the radius fixed (or a facet), a line at that l.
+    Otherwise the zero contour of the stored ``start_margin`` (each run's requested 1 - c(s) l), where it changes
+    sign on the map.
+    """
+    info = path_info(ds)
+    if info.get("kind") == "circle" and "init.l" in (xdim, ydim):
+        sgn = 1.0 if info.get("direction", "ccw") == "ccw" else -1.0
+        other, other_edges = (ydim, ye) if xdim == "init.l" else (xdim, xe)
+        if other == RADIUS_KEY:
+            lo, hi = float(min(other_edges)), float(max(other_edges))
+            R = np.geomspace(lo, hi, 200) if lo > 0 and use_log(ds, other) else np.linspace(lo, hi, 200)
+            ax.plot(*((sgn * R, R) if xdim == "init.l" else (R, sgn * R)), **FRENET_STYLE)
+            return f"Frenet bound l = {'' if sgn > 0 else '-'}R (1 - c l = 0, c = {'' if sgn > 0 else '-'}1/R)"
+        radius = float(ds[RADIUS_KEY].values[sel[RADIUS_KEY]]) if RADIUS_KEY in sel else info.get("radius")
+        if radius is None:
+            return None
+        (ax.axvline if xdim == "init.l" else ax.axhline)(sgn * radius, **FRENET_STYLE)
+        return f"Frenet bound l = {fmt(sgn * radius)} m (1 - c l = 0)"
+    if "start_margin" not in ds:
+        return None
+    m = ds["start_margin"].isel({d: i for d, i in sel.items() if d in ds["start_margin"].dims})
+    extra = [d for d in m.dims if d not in (xdim, ydim)]
+    m = m.isel({d: 0 for d in extra}).transpose(ydim, xdim)
+    z = np.asarray(m.values, float)
+    if not (np.isfinite(z).all() and (z <= 0).any() and (z > 0).any()):
+        return None
+    ax.contour(positions(ds[xdim].values, use_log(ds, xdim)), positions(ds[ydim].values, use_log(ds, ydim)), z,
+               levels=[0.0],
+               colors="k", linestyles="--", linewidths=1.8)  # fmt: skip
+    return "Frenet bound of the start, 1 - c(s) l = 0 (interpolated)"
+
+
 def roa_grid_map(ds, xdim: str, ydim: str) -> FigureItem:
-    """Outcome class over two initial-condition grid axes (the mode over samples where there are samples)."""
+    """Outcome class over two grid axes, initial conditions or an initial condition and a scenario number such as
+    the path's radius (the mode over samples where there are samples), with the Frenet bound of the start."""
     names = outcome_names(ds)
     cmap, norm, ncls = _outcome_cmap(names)
     panels, notes = facet_layout(ds, (xdim, ydim))
     fig, axes = new_figure(len(panels))
     xlog, ylog = use_log(ds, xdim), use_log(ds, ydim)
     xe, ye = _edges(ds[xdim].values, xlog), _edges(ds[ydim].values, ylog)
-    all_codes = []
+    all_codes, bounds = [], {}
     for ax, (sel, label) in zip(axes, panels, strict=True):
         o = ds["outcome"].isel(sel)
         extra = [d for d in o.dims if d not in (xdim, ydim)]
@@ -598,21 +753,30 @@ def roa_grid_map(ds, xdim: str, ydim: str) -> FigureItem:
             ax.set_xscale("log")
         if ylog:
             ax.set_yscale("log")
+        bound = _draw_frenet_bound(ax, ds, xdim, ydim, sel, xe, ye)
+        if bound:
+            bounds.setdefault(bound, Line2D([], [], label=bound, **FRENET_STYLE))
+        ax.set_xlim(min(xe), max(xe))
+        ax.set_ylim(min(ye), max(ye))
         value_ticks(ax, "x", ds[xdim].values, xlog)
         value_ticks(ax, "y", ds[ydim].values, ylog)
         ax.set_xlabel(axis_label(ds, xdim))
         ax.set_ylabel(axis_label(ds, ydim))
         if label:
             ax.set_title(label, fontsize=10)
-    _fig_legend(fig, _outcome_handles(np.concatenate([c.ravel() for c in all_codes]), names), "outcome")
+    _fig_legend(fig, _outcome_handles(np.concatenate([c.ravel() for c in all_codes]), names) + list(bounds.values()),
+                "outcome")  # fmt: skip
     if SAMPLE in ds.dims:
         notes.insert(0, f"each cell shows the most frequent class over its {ds.sizes[SAMPLE]} samples "
                         "(ties: the more severe class)")  # fmt: skip
     fig.suptitle(_title(ds, f"Region of attraction: outcome over {xdim} and {ydim}"), fontsize=11)
     name = "roa_map.png"
-    return FigureItem(name, f"Region of attraction over {xdim} x {ydim}", fig,
-                      _caption(f"Outcome class of each rollout over the initial-condition axes {xdim} (x) and "
-                               f"{ydim} (y); colours name the classes.", notes))  # fmt: skip
+    what = "initial-condition axes" if is_initial(xdim) and is_initial(ydim) else "axes"
+    text = f"Outcome class of each rollout over the {what} {xdim} (x) and {ydim} (y); colours name the classes."
+    if bounds:
+        text += (" Dashed: the Frenet validity bound of the start, 1 - c l = 0; a start beyond it is outside the "
+                 "Frenet chart of the path and is classed 'left Frenet validity'.")  # fmt: skip
+    return FigureItem(name, f"Region of attraction over {xdim} x {ydim}", fig, _caption(text, notes))
 
 
 def roa_samples_map(ds, roa: list[dict]) -> FigureItem:
@@ -708,6 +872,7 @@ def rate_map(ds, xdim: str, ydim: str, k_max: float, baselines: dict) -> FigureI
     xlog, ylog = use_log(ds, xdim), use_log(ds, ydim)
     xv, yv = np.asarray(ds[xdim].values, float), np.asarray(ds[ydim].values, float)
     xe, ye = _edges(xv, xlog), _edges(yv, ylog)
+    xp, yp = positions(xv, xlog), positions(yv, ylog)
     cells, marks = [], []
     for sel, _ in panels:
         sub = m.isel(sel)
@@ -733,7 +898,7 @@ def rate_map(ds, xdim: str, ydim: str, k_max: float, baselines: dict) -> FigureI
         ax.set_ylim(ye[0], ye[-1])
         value_ticks(ax, "x", xv, xlog)
         value_ticks(ax, "y", yv, ylog)
-        X, Y = np.meshgrid(xv, yv)
+        X, Y = np.meshgrid(xp, yp)
         handles = []
         if mk.any():
             ax.scatter(X[mk], Y[mk], marker="x", s=40, c="k", lw=1.2)
@@ -743,7 +908,7 @@ def rate_map(ds, xdim: str, ydim: str, k_max: float, baselines: dict) -> FigureI
                 if math.isfinite(val):
                     r, g, b, _ = cmap(norm(val))
                     ink = "white" if 0.299 * r + 0.587 * g + 0.114 * b < 0.5 else "0.1"
-                    ax.annotate(fmt(val, 2), (xv[ix], yv[iy]), xytext=(0, 9), textcoords="offset points",
+                    ax.annotate(fmt(val, 2), (xp[ix], yp[iy]), xytext=(0, 9), textcoords="offset points",
                                 ha="center", va="center", fontsize=7, color=ink)  # fmt: skip
         h1, o1 = _draw_boundaries(ax, bx, vertical=True, lim=(xe[0], xe[-1]))
         h2, o2 = _draw_boundaries(ax, by, vertical=False, lim=(ye[0], ye[-1]), style0=len(bx))
@@ -780,9 +945,14 @@ LINE_PANELS = (
 def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
     """Median and 10-90 % band over all other dims against one grid axis; converged fraction below."""
     m = run_metrics(ds)
-    x = np.asarray(ds[dim].values, float)
     log = use_log(ds, dim)
-    fig, axes = new_figure(4, ncols=2, panel_size=(5.2, 3.3))
+    x = positions(ds[dim].values, log)
+    panels = list(LINE_PANELS)
+    if has_noise(ds) and "steady" in m:
+        panels.append(("steady", "steady-state error, tail RMS, larger subsystem [m, rad]"))
+    if has_limits(ds) and "saturation" in m:
+        panels.append(("saturation", "time at the limit, most saturated input [-]"))
+    fig, axes = new_figure(len(panels) + 1, ncols=2, panel_size=(5.2, 3.3))
     rest = [d for d in m["rate"].dims if d != dim]
     bounds, notes = axis_boundaries(ds, dim, k_max, baselines)
     lim = (x.min(), x.max()) if x.size > 1 else (x[0], x[0])
@@ -793,7 +963,7 @@ def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
     if unresolved.any():
         notes.append(f"the metric panels leave out the {int(unresolved.sum())} numerically unresolved runs "
                      "(their numbers are not a solution)")  # fmt: skip
-    for ax, (key, ylabel) in zip(axes[:3], LINE_PANELS, strict=True):
+    for ax, (key, ylabel) in zip(axes[: len(panels)], panels, strict=True):
         v = np.asarray(m[key].transpose(dim, *rest).values, float).reshape(len(x), -1)
         v = np.where(unresolved, np.nan, v)
         fin = np.isfinite(v)
@@ -821,7 +991,7 @@ def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
         outside += o
     conv = np.asarray(m["converged"].transpose(dim, *rest).values, bool).reshape(len(x), -1)
     frac = conv.mean(axis=1)
-    ax = axes[3]
+    ax = axes[len(panels)]
     ax.plot(x, frac, "s-", color=OUTCOME_COLORS[0], lw=1.6, ms=4, label="converged fraction")
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("converged fraction [-]", fontsize=9)
@@ -836,9 +1006,11 @@ def line_plot(ds, dim: str, k_max: float, baselines: dict) -> FigureItem:
     if not rest:
         over = "one run per value"
     fig.suptitle(_title(ds, f"Metrics against {dim}"), fontsize=11)
+    extra = [label.split(",")[0].split(" [")[0] for key, label in panels[len(LINE_PANELS) :]]
     text = (
-        f"Convergence rate of the slower subsystem, settling time, peak input and converged fraction against "
-        f"{dim}: {over}; all runs, converged or not; dashed black: theoretical boundary where it applies."
+        f"Convergence rate of the slower subsystem, settling time, peak input{''.join(', ' + e for e in extra)} "
+        f"and converged fraction against {dim}: {over}; all runs, converged or not; dashed black: theoretical "
+        "boundary where it applies."
     )
     return FigureItem(f"line_{safe_name(dim)}.png", f"Metrics against {dim}", fig, _caption(text, notes))
 
@@ -878,5 +1050,5 @@ def pareto_plot(ds, coords: dict, values: dict, front: np.ndarray, unit_text: st
 __all__ = [
     "FigureItem", "pareto_front", "wilson_interval", "lyapunov_level", "outcome_fractions", "roa_rows", "best_rows",
     "boundaries", "run_metrics", "unit_metrics", "flatten", "kmax", "outcome_bars", "roa_grid_map", "roa_samples_map",
-    "rate_map", "line_plot", "pareto_plot",
+    "rate_map", "line_plot", "pareto_plot", "limit_rows", "nice_levels",
 ]  # fmt: skip

@@ -145,11 +145,15 @@ def build(ds) -> Report:
     # Region of attraction
     blocks.append(Block("h2", "Region of attraction"))
     ic = [d for d in grid if M.is_initial(d)]
+    scen = [d for d in grid if M.is_scenario(d)]
     if len(ic) >= 2:
         add_fig(M.roa_grid_map(ds, ic[0], ic[1]))
+    elif ic and scen:  # the ROA against a path's curvature, a limit, a noise level
+        add_fig(M.roa_grid_map(ds, ic[0], scen[0]))
     else:
         found = f" (found {', '.join(ic)})" if ic else ""
-        skipped.append(f"ROA grid map: needs two initial-condition grid axes (x0.*, init.*){found}")
+        skipped.append(f"ROA grid map: needs two initial-condition grid axes (x0.*, init.*), or one and a path, limit "
+                       f"or noise axis{found}")  # fmt: skip
     if has_mc:
         roa, notes = M.roa_rows(ds)
         add_fig(M.roa_samples_map(ds, roa))
@@ -224,6 +228,9 @@ def build(ds) -> Report:
     else:
         skipped.append("Pareto front: no converged run with a finite rate and peak input")
         blocks.append(Block("p", "No Pareto front: no converged run with a finite rate and peak input."))
+    if not kinematic:
+        blocks.append(Block("h2", "Best gains under a torque limit"))
+        blocks.append(_limit_table(ds, coords, values, ckeys, unit_text))
 
     blocks.append(Block("h2", "Best gains by metric"))
     best = M.best_rows(coords, values)
@@ -262,6 +269,38 @@ def build(ds) -> Report:
                ("summary config", str(ds.attrs.get("summary_config", "?")))]  # fmt: skip
     title = f"Sweep report: {desc}" if desc else "Sweep report"
     return Report(title, blocks, figures, skipped, footer)
+
+
+def _limit_table(ds, coords, values, ckeys, unit_text) -> Block:
+    """The "best gains under this limit" table (:func:`jaxmm.report.maps.limit_rows`), beside the Pareto front."""
+    rows, key = M.limit_rows(coords, values)
+    if not rows:
+        return Block("p", "No converged run with a finite rate and peak input: no best gains under a limit.")
+    shown = [k for k in ckeys if k != key]
+    sat = "saturation" in values
+    header = ([_coord_header(ds, key) if key else "peak input limit [N m]"] + [_coord_header(ds, k) for k in shown]
+              + ["rate [1/s]", "peak input [N m]", "settling time [s]"]
+              + (["time at the limit (most saturated input)"] if sat and key else []) + ["candidates"])  # fmt: skip
+    trows = []
+    for r in rows:
+        i = r["index"]
+        head = [M.fmt(r["limit"]) if math.isfinite(r["limit"]) else "inf (none)"]
+        if i is None:
+            trows.append(head + ["none converged"] + [""] * (len(header) - 3) + [str(r["n"])])
+            continue
+        cells = [M.fmt(coords[k][i]) for k in shown] + [M.fmt(values[m][i]) for m in ("rate", "torque", "settling")]
+        if sat and key:
+            cells.append(M.fmt(values["saturation"][i]))
+        trows.append(head + cells + [str(r["n"])])
+    if key:
+        cap = (f"For each value of the actuator-limit axis {key}: the converged {unit_text} with the highest rate "
+               "among those simulated under that limit (the plant received the controller's torques clipped to it; the "
+               "controller did not know). 'inf' is the unlimited run.")  # fmt: skip
+    else:
+        cap = (f"For round torque limits T: the converged {unit_text} with the highest rate among those whose peak "
+               "input stayed at or below T, which would run unchanged on actuators limited to T (the Pareto front "
+               "read at those limits). A sweep with a plant.tau_max axis simulates the limits instead.")  # fmt: skip
+    return Block("table", Table(header, trows, cap))
 
 
 MAX_LYAPUNOV_ROWS = 25

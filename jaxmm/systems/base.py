@@ -11,6 +11,12 @@ The closed-loop right-hand side has two modes (static):
 - ``"kinematic"`` (ideal): zeta = zeta_r exactly; the velocity slots of the
   state then carry zeta_r (set at the start, advanced with its exact
   derivative) and are never read by the right-hand side.
+
+Two departures from the ideal loop, both plant-side and unknown to the controller:
+actuator limits (``plant.tau_max``: the plant receives clip(tau, -tau_max, tau_max)) and
+measurement noise (``task.sensor``: the controller computes from q + n_q, zeta + n_zeta,
+the plant moves with the true state; the error signals, margins and Lyapunov function the
+summaries read are those of the true state).
 """
 
 from __future__ import annotations
@@ -18,11 +24,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._pytree import frozen
+from .._pytree import array, frozen
 from ..choices import MODES
 from ..controllers import computed_torque
 from ..linalg import extreme_singular_values
 from ..models import lagrange
+from ..paths import PLANAR_KINDS
 
 
 @frozen
@@ -39,7 +46,8 @@ class StepInfo:
     Lyapunov function, (34) for (nh,h), (39) for (nh,nh); ``stiffness``: an
     upper estimate of the largest |eigenvalue| of the closed loop's fast
     dynamics (see :func:`velocity_error_rate`), so that stiffness * dt is the
-    |lambda dt| RK4 meets.
+    |lambda dt| RK4 meets; ``saturated`` (n_tau,): 1 where the controller's torque exceeded the
+    plant's limit (the plant then received the limit; ``tau`` is what it received), else 0.
     """
 
     tau: jax.Array
@@ -51,6 +59,39 @@ class StepInfo:
     errors: jax.Array
     lyapunov: jax.Array
     stiffness: jax.Array
+    saturated: jax.Array
+
+
+SEED_LIMIT = 2**24  # noise seeds are whole numbers below this: exact in float32 as well as float64
+
+
+@frozen
+class Sensor:
+    """Measurement noise on what the controller sees: q_measured = q + n_q, zeta_measured = zeta + n_zeta.
+
+    ``sigma``, ``bias`` (n_q + n_zeta,): per coordinate, in layout order (q, then zeta): the standard deviation
+    of a Gaussian error and a constant offset. ``seed``: the rollout's noise seed (a whole number, 0 <= seed <
+    2^24, held as a float like every leaf). ``sample`` (n_q + n_zeta,): the error of the current RK4 step,
+    bias + sigma N(0, 1) with the normal draw of :func:`measurement_error`, written by the rollout before each
+    step (:func:`jaxmm.integrate.rollout`'s ``perturb``) and held over its four stages, so that the step is an
+    ordinary deterministic RK4 step. Controller states (the (nh,h) s, sdot) are internal: never noisy.
+    """
+
+    seed: jax.Array = array(0)
+    sigma: jax.Array = array(1)
+    bias: jax.Array = array(1)
+    sample: jax.Array = array(1)
+
+
+def measurement_error(sensor: Sensor, step):
+    """The measurement error of RK4 step ``step`` (an int32 index): bias + sigma * N(0, I).
+
+    Counter-based: the draw is a function of (seed, step) alone (``jax.random.fold_in`` of the seed's key by the
+    step index), never of a carried generator state, so a rollout's noise is the same whatever the batch it runs
+    in, its position there, the device or the scheduler.
+    """
+    key = jax.random.fold_in(jax.random.key(sensor.seed.astype(jnp.uint32)), step)
+    return sensor.bias + sensor.sigma * jax.random.normal(key, sensor.sigma.shape, sensor.sigma.dtype)
 
 
 def conditioning(M):
@@ -120,6 +161,8 @@ class System:
     zeta_names: tuple[str, ...]
     ctrl_names: tuple[str, ...] = ()
     tau_names: tuple[str, ...]
+    # The path kinds each part of the task may take, by name (jaxmm.paths.PLANAR_KINDS / SPATIAL_KINDS).
+    path_kinds: dict = {"platform": PLANAR_KINDS}
 
     # --- layout ---------------------------------------------------------------
     @property
@@ -180,28 +223,51 @@ class System:
         The controller differentiates its reference along the motion it
         believes in, qdot = G(q; nominal) zeta; the plant moves with
         G(q; plant) zeta (they differ only under model mismatch in a2, a3).
+        With a ``task.sensor`` the controller sees q and zeta plus the step's
+        measurement error; with finite ``plant.tau_max`` the plant receives the
+        controller's torques clipped to the limits.
         """
         q, zeta, c = self.split(x)
         mech = self.mechanism
-        zr, cdot, info, rate = self.linearized_reference(q, c, gains, nominal, task)
+        sensor = getattr(task, "sensor", None)
+        if sensor is None:
+            q_m, zeta_m = q, zeta
+        else:
+            nq = len(self.q_names)
+            q_m, zeta_m = q + sensor.sample[:nq], zeta + sensor.sample[nq:]
+        # One model, seen exactly: the controller's terms serve the plant too (G, the reduction).
+        shared = plant is nominal and sensor is None
+        zr, cdot, info, rate = self.linearized_reference(q_m, c, gains, nominal, task)
+        if sensor is not None:  # what the summaries judge is the true motion, not what the controller saw
+            info = self.reference(q, c, gains, nominal, task)[2]
         lyapunov, stiffness = info.pop("V_kin"), info.pop("kin_rate")
         if mode == "kinematic":
-            G_c = mech.G(q, nominal)
-            G_p = G_c if plant is nominal else mech.G(q, plant)  # exact model: one G
+            G_c = mech.G(q_m, nominal)
+            G_p = G_c if shared else mech.G(q, plant)
             zr_dot = rate(G_c @ zr, cdot)
             tau = jnp.zeros(mech.n_tau, x.dtype)
+            saturated = tau
             xdot = jnp.concatenate([G_p @ zr, zr_dot, cdot])
         elif mode == "dynamic":
-            red_c = self.reduced(q, zeta, nominal, coriolis)
-            zr_dot = rate(red_c.G @ zeta, cdot)  # G(q; nominal), from the reduction
+            red_c = self.reduced(q_m, zeta_m, nominal, coriolis)
+            zr_dot = rate(red_c.G @ zeta_m, cdot)  # G(q; nominal), from the reduction
             K = self.K_diag(gains)
             # C_K = 1/2 (dQ*/dt - C* - C*^T) vanishes identically for the Christoffel C (Property 1;
             # tests/test_models.py checks it to rounding), so adding it only costs work: it is skipped.
             use_ck = correction and coriolis != "christoffel"
-            tau = computed_torque(red_c, zeta, zr, zr_dot, K, use_ck)
-            # An exact model (the same pytree passed as plant and nominal) is reduced once.
-            red_p = red_c if plant is nominal else self.reduced(q, zeta, plant, coriolis)
-            zeta_dot = jnp.linalg.solve(red_p.Qs, red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds)
+            tau_c = computed_torque(red_c, zeta_m, zr, zr_dot, K, use_ck)
+            # The actuators deliver at most tau_max (the controller does not know). Written min(max(.)), the
+            # primitives the generated form has rules for; +inf (the default) leaves tau_c exactly.
+            lim = jnp.asarray(plant.tau_max, x.dtype)
+            tau = jnp.minimum(jnp.maximum(tau_c, -lim), lim)
+            saturated = (jnp.abs(tau_c) > lim).astype(x.dtype)
+            red_p = red_c if shared else self.reduced(q, zeta, plant, coriolis)
+            # Unsaturated, the plant's B* tau is written B* tau_c: with an exact model that is B* B*^-1 (...), which
+            # the generated form cancels exactly (and a run that never saturates is the unlimited run bit for bit);
+            # saturated, B* tau itself (B* tau_c + B* (tau - tau_c) would cancel large terms).
+            free = red_p.Bs @ tau_c - red_p.Cs @ zeta - red_p.Ds
+            held = red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds
+            zeta_dot = jnp.linalg.solve(red_p.Qs, jnp.where(jnp.max(saturated) > 0, held, free))
             xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
             E = zeta - zr
             lyapunov = lyapunov + 0.5 * E @ red_c.Qs @ E
@@ -209,7 +275,8 @@ class System:
             stiffness = jnp.maximum(stiffness, velocity_error_rate(red_p.Qs, A))
         else:
             raise ValueError(f"unknown mode {mode!r}; expected one of {MODES}")
-        return xdot, StepInfo(tau=tau, zeta_r=zr, lyapunov=lyapunov, stiffness=stiffness, **info)
+        return xdot, StepInfo(tau=tau, zeta_r=zr, lyapunov=lyapunov, stiffness=stiffness, saturated=saturated,
+                              **info)  # fmt: skip
 
     def plant_rhs(self, x, tau, plant, coriolis="christoffel"):
         """Open-loop plant: xdot (n_x,) under torques ``tau`` (n_tau,); controller states frozen.

@@ -7,13 +7,15 @@ Inputs tau (5,): (tau_R, tau_L, tau_1, f_2, tau_3).
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
-from .._pytree import frozen, static
+from .._pytree import array, frozen, static
 from ..controllers import path_acceleration, samson
 from ..models.mobile_manipulator import RTRMobileManipulator, RTRParams
-from ..paths import Line, SpatialLine, frenet
+from ..paths import PLANAR_KINDS, SPATIAL_KINDS, Line, SpatialLine, frenet
 from .base import System, conditioning, platform_rate, quadratic_root_max
 
 
@@ -38,12 +40,17 @@ def unit_gamma(s):
 
 @frozen
 class NhhTask:
-    """Desired paths: the platform's planar path, the arm's spatial path Pi(s) in B, s_max, gamma(s)."""
+    """Desired paths: the platform's planar path, the arm's spatial path Pi(s) in B, s_max, gamma(s); and how the
+    rollout is run: ``start_margin`` (1 - c l of the platform's start as requested in Frenet coordinates of its
+    path, ``init.*``; +inf for a start given as a pose; <= 0: outside the chart, flagged from step 0) and
+    ``sensor`` (measurement noise, a :class:`~jaxmm.systems.base.Sensor`; None: exact measurements)."""
 
     platform_path: object
     arm_path: object
-    s_max: float = 0.2
+    s_max: float = array(0, 0.2)
     gamma: object = static(unit_gamma)
+    start_margin: float = array(0, math.inf)
+    sensor: object = None
 
 
 class _NHH(System):
@@ -57,6 +64,7 @@ class _NHH(System):
     zeta_names = ("v", "omega", "th1dot", "th2dot", "th3dot")
     ctrl_names = ("s", "sdot")
     tau_names = ("tau_R", "tau_L", "tau_1", "f_2", "tau_3")
+    path_kinds = {"platform": PLANAR_KINDS, "arm": SPATIAL_KINDS}  # Pi(s) is a curve in space, in the base frame
 
     def paper_state(self):
         return jnp.array([0.0, 2.0, 0.75 * jnp.pi, 0.0, 0.6732, -jnp.pi / 3] + [0.0] * 7)
@@ -90,7 +98,9 @@ class _NHH(System):
         rcond, norm = conditioning(J)
         e_s = s - task.s_max
         info = dict(
-            margin_platform=fr.margin, margin_arm=jnp.inf + 0.0 * s, rcond=rcond, kl_norm=norm,
+            # a start requested outside the Frenet chart (task.start_margin <= 0) is flagged from step 0
+            margin_platform=jnp.minimum(fr.margin, task.start_margin), margin_arm=jnp.inf + 0.0 * s,
+            rcond=rcond, kl_norm=norm,
             errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(e_p @ e_p + e_s**2)]),
             # (34) without its velocity-error term 1/2 E^T Q* E (added by the caller)
             V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * sdot**2

@@ -6,12 +6,14 @@ Inputs tau (4,): (tau_R, tau_L, tau_th1, tau_wheel).
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
-from .._pytree import frozen
+from .._pytree import array, frozen
 from ..controllers import frenet_arm_control, samson
 from ..models.mobile_manipulator import PendulumMobileManipulator, PendulumParams
-from ..paths import Circle, Line, frenet
+from ..paths import PLANAR_KINDS, Circle, Line, frenet
 from .base import System, conditioning, platform_rate
 
 
@@ -33,10 +35,13 @@ class NhnhGains:
 
 @frozen
 class NhnhTask:
-    """Desired paths: the platform's planar path and the pendulum tip's path in the X_b Z_b plane."""
+    """Desired paths: the platform's planar path and the pendulum tip's path in the X_b Z_b plane; ``start_margin``
+    and ``sensor`` as in :class:`~jaxmm.systems.nhh.NhhTask`."""
 
     platform_path: object
     arm_path: object
+    start_margin: float = array(0, math.inf)
+    sensor: object = None
 
 
 class _NHNH(System):
@@ -50,6 +55,7 @@ class _NHNH(System):
     zeta_names = ("v", "omega", "u1", "u2")
     ctrl_names = ()
     tau_names = ("tau_R", "tau_L", "tau_1", "tau_w")
+    path_kinds = {"platform": PLANAR_KINDS, "arm": PLANAR_KINDS}  # the tip's path lies in the X_b Z_b plane
 
     def paper_state(self):
         return jnp.array([0.0, 2.0, 0.75 * jnp.pi, 0.0, 0.5 * jnp.pi, -0.5 * jnp.pi + 0.1, 0.0] + [0.0] * 4)
@@ -74,7 +80,8 @@ class _NHNH(System):
         u_r, xi_m, K_l, fa = frenet_arm_control(q[3:7], nominal, task.arm_path, g.Lambda)
         rcond, norm = conditioning(K_l)
         info = dict(
-            margin_platform=fr.margin, margin_arm=fa.margin, rcond=rcond, kl_norm=norm,
+            # a start requested outside the Frenet chart (task.start_margin <= 0) is flagged from step 0
+            margin_platform=jnp.minimum(fr.margin, task.start_margin), margin_arm=fa.margin, rcond=rcond, kl_norm=norm,
             errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(xi_m @ xi_m)]),
             V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * xi_m @ xi_m,  # (39) less 1/2 E^T Q* E
             kin_rate=jnp.maximum(platform_rate(g), conditioning(g.Lambda)[1]),  # ideal arm: xi_m dot = -Lambda xi_m

@@ -55,24 +55,25 @@ def run_chunk(spec: SweepSpec, sim: Simulator, i: int, auto_sims: dict | None = 
         out = _run_auto(spec, sim, batch, {} if auto_sims is None else auto_sims)
     else:
         rows = np.concatenate([np.arange(len(idx)), np.full(spec.chunk_size - len(idx), len(idx) - 1)])
-        res = sim.run(**_take(batch, rows))
+        res = sim.run(**_take(batch, rows, spec.task_varies))
         out = {k: v[: len(idx)] for k, v in res.summary.items()}
         out["dt"] = np.full(len(idx), sim.dt)
     out["conditions_violated"] = violation_bits(spec.system, spec.mode, batch["gains"], out["max_kl_norm"])
+    out["start_margin"] = np.broadcast_to(np.asarray(batch["task"].start_margin, dtype=spec.dtype), len(idx)).copy()
     return out
 
 
-def _take(batch: dict, rows) -> dict:
-    """The runs ``rows`` of a batch of Simulator.run arguments (the task is shared, not batched)."""
+def _take(batch: dict, rows, task_batched: bool = False) -> dict:
+    """The runs ``rows`` of a batch of Simulator.run arguments (the task too where each run has its own)."""
     take = lambda tree: jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], tree)  # noqa: E731
-    return {k: (v if k == "task" else take(v)) for k, v in batch.items()}
+    return {k: (v if k == "task" and not task_batched else take(v)) for k, v in batch.items()}
 
 
-def _padded_run(sim: Simulator, batch: dict, rows) -> dict:
+def _padded_run(sim: Simulator, batch: dict, rows, task_batched: bool = False) -> dict:
     """Run ``rows`` of ``batch`` padded to the next power of two (few compiled shapes), padding dropped."""
     n = 1 << max(0, int(np.ceil(np.log2(len(rows)))))
     padded = np.concatenate([rows, np.full(n - len(rows), rows[-1])])
-    res = sim.run(**_take(batch, padded))
+    res = sim.run(**_take(batch, padded, task_batched))
     return {k: v[: len(rows)] for k, v in res.summary.items()}
 
 
@@ -92,7 +93,7 @@ def _run_auto(spec: SweepSpec, sim: Simulator, batch: dict, sims: dict) -> dict:
     for attempt in range(AUTO_REFINEMENTS + 1):
         for kk in np.unique(k[todo]):
             rows = todo[k[todo] == kk]
-            res = _padded_run(sim_for(int(kk)), batch, rows)
+            res = _padded_run(sim_for(int(kk)), batch, rows, spec.task_varies)
             res["dt"] = np.full(len(rows), sim_for(int(kk)).dt)
             for name, v in res.items():
                 out.setdefault(name, np.empty((n, *v.shape[1:]), v.dtype))[rows] = v

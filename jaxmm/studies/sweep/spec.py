@@ -24,11 +24,25 @@ Format (every key optional unless marked)::
     tol = 1e-3
     tail_start = 0.5
 
+    [path.platform]            # optional: the platform's desired path (default: the scenario's line)
+    kind = "circle"            # line | circle | ellipse | sinusoid (jaxmm.paths.PLANAR_KINDS)
+    center = [0.0, 0.0]        # the kind's numbers (unset ones: its defaults); see README "Paths"
+    radius = 5.0
+    direction = "ccw"          # circle, ellipse: "ccw" (curvature > 0) or "cw"
+    [path.arm]                 # optional: the arm's path; (nh,nh): the same planar kinds, in the X_b Z_b
+    kind = "circle"            # plane; (nh,h): line | circle in space (jaxmm.paths.SPATIAL_KINDS), and
+    radius = 0.2               # s_max, the end of the path
+
     [set]                      # fixed overrides, the CLI's --set keys
     "gains.K1" = 50
+    "plant.tau_max" = 20.0     # actuator limits: one number (every input) or one per input
+    "noise.sigma.th3" = 1e-3   # measurement noise (standard deviation) on one coordinate of q or zeta
+    "noise.seed" = 0
 
     [[axis]]                   # one grid axis per table; axes combine as a full grid
-    key = "gains.K2"           # any --set key: gains.*, x0.*, init.*, plant.*, nominal.*, params.*
+    key = "gains.K2"           # any --set key: gains.*, x0.*, init.*, plant.*, nominal.*, params.*,
+                               # path.PART.PARAM (path.platform.radius, path.platform.center_2), noise.*,
+                               # plant.tau_max.NAME (its values may include inf: no limit)
     log = [1.0, 1000.0, 13]    # exactly one of: lin = [lo, hi, n], log = [lo, hi, n], values = [...]
     relative = false           # true: values multiply the baseline value (mismatch factors)
 
@@ -41,7 +55,12 @@ Format (every key optional unless marked)::
 
 The runs are the C-order product of the grid axes (in file order) and, last,
 the Monte-Carlo samples. Every problem raises InputError naming the file and
-the key.
+the key. A path's kind and direction are fixed for the whole sweep (they are
+part of the compiled configuration); its numbers, the actuator limits and the
+noise levels and seed may be swept like any other value. ``noise.seed`` is
+each rollout's own: fixed in ``[set]``, every run sees the same noise sequence
+(common random numbers); on an axis (``values = [0, 1, 2, 3]``) each value is
+one realisation.
 """
 
 from __future__ import annotations
@@ -56,13 +75,14 @@ import numpy as np
 
 from ...errors import InputError
 from ...fields import RHS_CHOICES
+from ...keys import parse_key
 from ...models.lagrange import CORIOLIS_FACTORIZATIONS
-from ...scenarios import SCENARIOS, Scenario, apply_overrides, get_value, scenario
+from ...scenarios import SCENARIOS, Scenario, apply_overrides, get_value, path_kinds, scenario, set_path
 from ...simulate import stack
 from ...summaries import SummaryConfig
 from ...systems import MODES, SYSTEMS, get_system
 
-TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
+TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo", "path"}
 SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
               "frenet_tol", "singular_tol", "dt_max", "dt_safety", "rhs"}  # fmt: skip
 AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
@@ -115,6 +135,7 @@ class SweepSpec:
     rhs: str = "generated"
     summary: SummaryConfig = SummaryConfig()
     fixed: dict = dataclasses.field(default_factory=dict)
+    paths: dict = dataclasses.field(default_factory=dict)  # part -> its [path.PART] table
     axes: tuple = ()
     montecarlo: MonteCarlo | None = None
     description: str = ""
@@ -152,18 +173,38 @@ class SweepSpec:
         return out
 
     def baseline(self) -> Scenario:
-        """The scenario with the fixed ``[set]`` overrides applied."""
-        return apply_overrides(scenario(self.system, self.scenario), self.system, self.fixed)
+        """The scenario with the ``[path.*]`` tables and the fixed ``[set]`` overrides applied."""
+        sc = scenario(self.system, self.scenario)
+        for part, table in self.paths.items():
+            sc = set_path(sc, self.system, part, table, where=f"{self._where()}[path.{part}] ")
+        return apply_overrides(sc, self.system, self.fixed)
+
+    @property
+    def swept_keys(self) -> list[str]:
+        return [a.key for a in self.axes] + (list(self.montecarlo.box) if self.montecarlo else [])
+
+    @property
+    def task_varies(self) -> bool:
+        """Whether runs differ in their task (a path number, the noise, a start requested in Frenet coordinates or
+        a pose replacing it): then every run carries its own, batched."""
+        for key in self.swept_keys:
+            k = parse_key(key)
+            if k.group in ("path", "noise", "init") or (k.group == "x0" and k.name in ("x", "y", "theta")):
+                return True
+        return False
 
     def _baseline_value(self, base: Scenario, key: str) -> float:
         """The baseline value a relative axis's factors multiply (InputError naming the axis otherwise)."""
         try:
             if key.startswith("init."):
                 raise InputError("a Frenet coordinate of the start has no baseline to multiply")
-            return get_value(base, self.system, key)
+            v = get_value(base, self.system, key)
+            if not math.isfinite(v):
+                raise InputError(f"its baseline is {v} (no limit)")
+            return v
         except InputError as exc:
             raise InputError(f"relative = true needs a scalar gain, state or "
-                             f"parameter key ({exc})") from None  # fmt: skip
+                             f"parameter key with a finite baseline ({exc})") from None  # fmt: skip
 
     def overrides(self, index: int, _cache=None) -> dict[str, float]:
         """Absolute override values of run ``index`` (flat, C order over ``dims``)."""
@@ -184,7 +225,8 @@ class SweepSpec:
         scs = [apply_overrides(base, self.system, self.overrides(int(i), (base, samples))) for i in indices]
         return dict(
             x0=jnp.stack([s.x0 for s in scs]), gains=stack([s.gains for s in scs]),
-            plant=stack([s.plant for s in scs]), nominal=stack([s.nominal for s in scs]), task=base.task,
+            plant=stack([s.plant for s in scs]), nominal=stack([s.nominal for s in scs]),
+            task=stack([s.task for s in scs]) if self.task_varies else base.task,
         )  # fmt: skip
 
     def _where(self) -> str:
@@ -236,7 +278,13 @@ def _axis(where, i, tbl) -> Axis:
     if kind == "values":
         if not isinstance(spec, list) or not spec:
             _err(where, f"{name}: values must be a non-empty list of numbers, got {spec!r}")
-        vals = np.array([_number(where, f"{name} values", v) for v in spec], dtype=float)
+        try:
+            limit = parse_key(key).name == "tau_max"
+        except InputError:
+            limit = False  # an unknown key: named in the message of _validate_keys
+        # a torque limit may be +inf: no limit (the unlimited runs beside the limited ones)
+        ok = lambda v: limit and isinstance(v, float) and v == math.inf  # noqa: E731
+        vals = np.array([v if ok(v) else _number(where, f"{name} values", v) for v in spec], dtype=float)
         scale = "list"
     else:
         if not isinstance(spec, list) or len(spec) != 3:
@@ -331,6 +379,16 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         _err(where, '[set] must be a table of "KEY" = value')
     kw["fixed"] = dict(fixed)
 
+    paths = doc.get("path", {})
+    if not isinstance(paths, dict) or not all(isinstance(t, dict) for t in paths.values()):
+        _err(where, '[path.PART] must be tables, e.g. [path.platform] with kind = "circle"')
+    for part in paths:
+        try:
+            path_kinds(get_system(kw["system"]), part)
+        except InputError as exc:
+            _err(where, f"[path.{part}]: {exc}")
+    kw["paths"] = {part: dict(t) for part, t in paths.items()}
+
     axes_raw = doc.get("axis", [])
     if not isinstance(axes_raw, list):
         _err(where, "axes are [[axis]] tables (an array of tables)")
@@ -372,21 +430,29 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
 def _validate_keys(spec: SweepSpec, where: str):
     """Every key must exist for the system: try it on the baseline (no compute)."""
     system = get_system(spec.system)
+    sc = scenario(system, spec.scenario)
+    for part, table in spec.paths.items():
+        try:
+            sc = set_path(sc, system, part, table, where=f"[path.{part}] ")
+        except InputError as exc:
+            _err(where, str(exc))
     try:
-        base = apply_overrides(scenario(system, spec.scenario), system, spec.fixed)
+        base = apply_overrides(sc, system, spec.fixed)
     except InputError as exc:
         _err(where, f"[set] {exc}")
     for a in spec.axes:
         try:
-            apply_overrides(base, system, {a.key: float(a.values[0])})
-            if a.relative:
-                spec._baseline_value(base, a.key)
+            factor = spec._baseline_value(base, a.key) if a.relative else 1.0
+            # every value: a path number, limit or noise level is checked on its own (a radius must be positive)
+            for v in a.values:
+                apply_overrides(base, system, {a.key: float(v) * factor})
         except InputError as exc:
             _err(where, f"[[axis]] {a.key!r}: {exc}")
     if spec.montecarlo:
-        for k, (lo, _) in spec.montecarlo.box.items():
+        for k, (lo, hi) in spec.montecarlo.box.items():
             try:
                 apply_overrides(base, system, {k: lo})
+                apply_overrides(base, system, {k: hi})
             except InputError as exc:
                 _err(where, f"[montecarlo.box] {k!r}: {exc}")
 

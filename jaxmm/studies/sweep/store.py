@@ -35,7 +35,9 @@ import numpy as np
 from ...errors import InputError
 from ...io import provenance
 from ...io import write_text_atomic as atomic_write
+from ...keys import parse_key
 from ...outcomes import OUTCOMES, flag_attrs, outcome_attrs
+from ...scenarios import path_summary
 from ...summaries import METRICS, SUBSYSTEMS
 from ...systems import get_system
 from ...systems.theory import bit_texts
@@ -56,6 +58,15 @@ VARIABLES = {name: (m.dims, m.integer, dict(units=m.units, long_name=m.long_name
 VARIABLES["dt"] = ((), False, dict(units="s", long_name="RK4 step the rollout ran at"))
 VARIABLES["conditions_violated"] = ((), True, dict(units="1", long_name="sufficient gain conditions violated "
                                                    "(bitmask; K2 against the run's own sup ||K_l||)"))  # fmt: skip
+VARIABLES["start_margin"] = (
+    (),
+    False,
+    dict(
+        units="1",
+        long_name="1 - c l of the platform's start as requested "
+        "in Frenet coordinates (init.*; inf: a pose); <= 0: outside the chart",
+    ),
+)
 METRIC_DIMS = {name: v[0] for name, v in VARIABLES.items()}
 
 
@@ -164,7 +175,7 @@ class SweepStore:
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
-            rhs=self.rhs_kind or s.rhs,
+            rhs=self.rhs_kind or s.rhs, **_scenario_attrs(s),
             summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance(device)),
         )  # fmt: skip
 
@@ -214,6 +225,16 @@ class SweepStore:
 
     def is_complete(self) -> bool:
         return (self.dir / COMPLETE).exists()
+
+
+def _scenario_attrs(spec: SweepSpec) -> dict:
+    """What the report needs to know of the scenario beyond the axes: the paths (kind, direction, baseline numbers,
+    JSON), whether actuator limits or measurement noise take part anywhere (0/1)."""
+    base = spec.baseline()
+    swept = [parse_key(k) for k in spec.swept_keys]
+    limits = bool(np.any(np.isfinite(np.asarray(base.plant.tau_max)))) or any(k.name == "tau_max" for k in swept)
+    noise = base.task.sensor is not None or any(k.group == "noise" for k in swept)
+    return dict(paths=json.dumps(path_summary(spec.system, base.task)), limits=int(limits), noise=int(noise))
 
 
 class IncompleteError(InputError):
