@@ -287,7 +287,8 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
     x0 = np.array(sc.x0, dtype=float)
     parts = {"gains": {}, "plant": {}, "nominal": {}}
     init, lam = {}, np.array(sc.gains.Lambda, dtype=float) if hasattr(sc.gains, "Lambda") else None
-    tau_max = np.array(sc.plant.tau_max, dtype=float)
+    n_tau = len(system.tau_names)
+    tau_max = np.full(n_tau, np.inf) if sc.plant.tau_max is None else np.array(sc.plant.tau_max, dtype=float)
     paths: dict = {}
     noise = []
     pose_set = False
@@ -393,7 +394,8 @@ def get_value(sc: Scenario, system: str | System, key: str) -> float:
         return float(np.asarray(getattr(sensor, k.name))[names.index(k.item)])
     else:
         obj = sc.gains if k.group == "gains" else sc.nominal if k.group == "nominal" else sc.plant
-        v = np.asarray(getattr(obj, k.name), dtype=float)
+        v = getattr(obj, k.name)
+        v = np.full(len(system.tau_names), np.inf) if v is None else np.asarray(v, dtype=float)  # no limits
         if k.item is not None:
             vals = {float(v[system.tau_names.index(n)]) for n in k.item.split("+")}
             if len(vals) > 1:

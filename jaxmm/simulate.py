@@ -228,7 +228,8 @@ class Simulator:
         """Fill defaults (paper scenario; nominal defaults to plant), check shapes, cast dtypes.
 
         The nominal parameters' ``tau_max`` is set to the plant's: the controller never reads the actuator limits,
-        and so an exact model with limits stays one model (one reduction). A task's sensor whose standard
+        and so an exact model with limits stays one model (one reduction). Limits (``tau_max`` not None) are part
+        of the compiled configuration: the loop clips only where some are given. A task's sensor whose standard
         deviations and biases are all zero (in every rollout) is dropped: that run is the noise-free one, bit for
         bit. A task of another structure than the paper's (other path kinds, a sensor) is batched where its leaves
         carry one axis more than their declared ranks (:func:`jaxmm._pytree.template`).
@@ -254,6 +255,9 @@ class Simulator:
                 size, val = (arr.shape[0] if arr.ndim == 2 else None), arr
             else:
                 template = tmpl[name]
+                if name in ("plant", "nominal") and getattr(val, "tau_max", None) is not None:
+                    # actuator limits: the parameters carry a (n_tau,) leaf more than the default (None: none)
+                    template = dataclasses.replace(template, tau_max=np.zeros(self.system.mechanism.n_tau))
                 if name == "task" and _treedef(val) != _treedef(template) and type(val) is type(template):
                     # another kind of path (a circle, a parametric curve) or a sensor: its pytree structure is part
                     # of the compiled configuration; its leaves' declared ranks tell whether it is batched (a user

@@ -195,7 +195,10 @@ def test_parameter_tables_match_params_dataclass(name):
     _assert_same_names(f"{name}.arm_params", arm, [f.name for f in dataclasses.fields(P) if f.name not in platform])
     for key, rows in (("platform.params", platform), (f"{name}.arm_params", arm)):
         for field, row in rows.items():
-            _assert_value(key, field, row["value"], getattr(P, field))
+            if getattr(P, field) is None:  # an optional parameter the paper scenario leaves out (tau_max)
+                assert row["value"] == "none", f"table {key!r}, {field}: documented {row['value']!r}, code None"
+            else:
+                _assert_value(key, field, row["value"], getattr(P, field))
             assert row["unit"], f"table {key!r}, row {field}: no unit"
 
 

@@ -300,17 +300,21 @@ def test_start_beyond_the_radius_on_the_inner_side_is_outside_the_frenet_chart(d
 # Torque limits
 # ==================================================================================================
 def test_limits_above_the_peak_torque_change_nothing_bit_for_bit():
+    """Limits that never bind: the run is that of tau_max = inf (the same compiled loop, with its clip) bit for bit,
+    and that of the loop without limits (tau_max None, no clip compiled: the default) to rounding."""
     sim = _sim("nhnh", t_final=1.0, dt=1e-3, save_dt=0.1)
     free = sim.run()
     peak = free.summary["peak_tau"]
     assert np.all(free.summary["saturation_fraction"] == 0)
+    P = jaxmm.NHNH.Params()
+    unlimited = sim.run(plant=dataclasses.replace(P, tau_max=jnp.full(4, jnp.inf)))
     # The peak is read at each step's start; RK4's inner stages meet somewhat larger torques where tau changes
     # fast (the first steps): 20 % above it is above all of them.
-    P = dataclasses.replace(jaxmm.NHNH.Params(), tau_max=jnp.asarray(peak * 1.2))
-    held = sim.run(plant=P)
-    np.testing.assert_array_equal(held.state, free.state)
-    for k, v in free.summary.items():
+    held = sim.run(plant=dataclasses.replace(P, tau_max=jnp.asarray(peak * 1.2)))
+    np.testing.assert_array_equal(held.state, unlimited.state)
+    for k, v in unlimited.summary.items():
         np.testing.assert_array_equal(held.summary[k], v, err_msg=k)
+    assert _rel(unlimited.state, free.state) < 1e-12
     # ... and a limit below the peak does bind (the comparison above could not miss a clip)
     low = sim.run(plant=dataclasses.replace(P, tau_max=jnp.asarray(peak * 0.5)))
     assert np.all(low.summary["saturation_fraction"] > 0) and np.all(low.summary["peak_tau"] <= peak * 0.5)

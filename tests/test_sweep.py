@@ -259,7 +259,8 @@ def _trajectory_fixture(sweep):
     res = sim.run(**batch)
     sig = sim.signals(res)
     over_time = jax.vmap(_arm_matrix_fn(spec.system), in_axes=(0, None, None, None))
-    mats = jax.jit(jax.vmap(over_time, in_axes=(0, 0, 0, None)))(
+    # each run carries its own task where the runs differ in it (here: the requested start's Frenet margin)
+    mats = jax.jit(jax.vmap(over_time, in_axes=(0, 0, 0, 0 if spec.task_varies else None)))(
         jnp.asarray(res.state), res.inputs["gains"], res.inputs["nominal"], res.inputs["task"]
     )
     return dict(sim=sim, res=res, sig=sig, mats=np.asarray(mats))
@@ -841,7 +842,8 @@ def _info(scale, n_tau=4):
     one = jnp.array(1.0)
     return StepInfo(tau=jnp.full(n_tau, 5.0) * scale, zeta_r=jnp.zeros(4), margin_platform=one * scale,
                     margin_arm=0.7 * one * scale, rcond=0.04 * one * scale, kl_norm=3.0 * one * scale,
-                    errors=jnp.array([2.0, 0.1]) * scale, lyapunov=one * scale, stiffness=100.0 * one)  # fmt: skip
+                    errors=jnp.array([2.0, 0.1]) * scale, lyapunov=one * scale, stiffness=100.0 * one,
+                    saturated=jnp.zeros(n_tau))  # fmt: skip
 
 
 def test_state_blowing_up_in_one_step_is_diverged():

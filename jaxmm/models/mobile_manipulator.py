@@ -41,13 +41,10 @@ class RTRParams(PlatformParams):
     m3: float = 0.5
     I1: float = 0.01
     g: float = 9.81
-    # (5,) actuator saturation limits |tau_i| <= tau_max_i (N m; N for f_2); default +inf: none. A plant
+    # (5,) actuator saturation limits |tau_i| <= tau_max_i (N m; N for f_2), +inf for an unlimited input; None
+    # (the default): no limits, and no clipping in the compiled loop (the pytree structure tells). A plant
     # property: the controller never reads it (a controller-nominal copy only mirrors the plant's).
     tau_max: object = None
-
-    def __post_init__(self):
-        if self.tau_max is None:
-            object.__setattr__(self, "tau_max", jnp.full(5, jnp.inf))
 
 
 @frozen
@@ -68,12 +65,8 @@ class PendulumParams(PlatformParams):
     a3: float = 0.2
     I_w: float = 0.05
     g: float = 9.81
-    # (4,) actuator saturation limits |tau_i| <= tau_max_i (N m); default +inf: none (see RTRParams.tau_max)
+    # (4,) actuator saturation limits |tau_i| <= tau_max_i (N m); None: none (see RTRParams.tau_max)
     tau_max: object = None
-
-    def __post_init__(self):
-        if self.tau_max is None:
-            object.__setattr__(self, "tau_max", jnp.full(4, jnp.inf))
 
 
 class RTRMobileManipulator:

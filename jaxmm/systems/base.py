@@ -13,7 +13,8 @@ The closed-loop right-hand side has two modes (static):
   derivative) and are never read by the right-hand side.
 
 Two departures from the ideal loop, both plant-side and unknown to the controller:
-actuator limits (``plant.tau_max``: the plant receives clip(tau, -tau_max, tau_max)) and
+actuator limits (``plant.tau_max``: the plant receives clip(tau, -tau_max, tau_max); None, the default,
+compiles the loop without the clip) and
 measurement noise (``task.sensor``: the controller computes from q + n_q, zeta + n_zeta,
 the plant moves with the true state; the error signals, margins and Lyapunov function the
 summaries read are those of the true state).
@@ -256,18 +257,23 @@ class System:
             # tests/test_models.py checks it to rounding), so adding it only costs work: it is skipped.
             use_ck = correction and coriolis != "christoffel"
             tau_c = computed_torque(red_c, zeta_m, zr, zr_dot, K, use_ck)
-            # The actuators deliver at most tau_max (the controller does not know). Written min(max(.)), the
-            # primitives the generated form has rules for; +inf (the default) leaves tau_c exactly.
-            lim = jnp.asarray(plant.tau_max, x.dtype)
-            tau = jnp.minimum(jnp.maximum(tau_c, -lim), lim)
-            saturated = (jnp.abs(tau_c) > lim).astype(x.dtype)
             red_p = red_c if shared else self.reduced(q, zeta, plant, coriolis)
-            # Unsaturated, the plant's B* tau is written B* tau_c: with an exact model that is B* B*^-1 (...), which
-            # the generated form cancels exactly (and a run that never saturates is the unlimited run bit for bit);
-            # saturated, B* tau itself (B* tau_c + B* (tau - tau_c) would cancel large terms).
+            # With an exact model B* tau_c is B* B*^-1 (...), which the generated form cancels exactly.
             free = red_p.Bs @ tau_c - red_p.Cs @ zeta - red_p.Ds
-            held = red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds
-            zeta_dot = jnp.linalg.solve(red_p.Qs, jnp.where(jnp.max(saturated) > 0, held, free))
+            if getattr(plant, "tau_max", None) is None:  # no limits (static: the pytree's structure)
+                tau, saturated = tau_c, jnp.zeros_like(tau_c)
+                zeta_dot = jnp.linalg.solve(red_p.Qs, free)
+            else:
+                # The actuators deliver at most tau_max (the controller does not know); min(max(.)): primitives
+                # the generated form has rules for; +inf leaves an input's tau_c exactly.
+                lim = jnp.asarray(plant.tau_max, x.dtype)
+                tau = jnp.minimum(jnp.maximum(tau_c, -lim), lim)
+                saturated = (jnp.abs(tau_c) > lim).astype(x.dtype)
+                # Unsaturated, the plant's force is the unlimited loop's own (a run that never saturates is that of
+                # tau_max = inf, bit for bit); saturated, B* tau itself (B* tau_c + B* (tau - tau_c) would cancel
+                # large terms).
+                held = red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds
+                zeta_dot = jnp.linalg.solve(red_p.Qs, jnp.where(jnp.max(saturated) > 0, held, free))
             xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
             E = zeta - zr
             lyapunov = lyapunov + 0.5 * E @ red_c.Qs @ E

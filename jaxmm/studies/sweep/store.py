@@ -232,7 +232,7 @@ def _scenario_attrs(spec: SweepSpec) -> dict:
     JSON), whether actuator limits or measurement noise take part anywhere (0/1)."""
     base = spec.baseline()
     swept = [parse_key(k) for k in spec.swept_keys]
-    limits = bool(np.any(np.isfinite(np.asarray(base.plant.tau_max)))) or any(k.name == "tau_max" for k in swept)
+    limits = base.plant.tau_max is not None or any(k.name == "tau_max" for k in swept)
     noise = base.task.sensor is not None or any(k.group == "noise" for k in swept)
     return dict(paths=json.dumps(path_summary(spec.system, base.task)), limits=int(limits), noise=int(noise))
 
