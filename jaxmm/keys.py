@@ -103,3 +103,64 @@ def parse_key(text: str) -> Key:
         matrix, i = MATRIX_ENTRIES[name]
         return Key(text=text, group=group, name=matrix, entry=i)
     return Key(text=text, group=group, name=name)
+
+
+# Units of path parameters by name, the same in every kind that has the name (jaxmm.paths.PLANAR_KINDS,
+# SPATIAL_KINDS; kept here since this module imports no JAX).
+PATH_PARAM_UNITS = {"point": "m", "center": "m", "radius": "m", "a": "m", "b": "m", "amplitude": "m",
+                    "wavelength": "m", "s_max": "m", "angle": "rad", "phase": "rad", "direction": "1", "u": "1",
+                    "w": "1"}  # fmt: skip
+
+
+def _state_units(name: str, system: str) -> str:
+    """Unit of the state entry ``name`` (q or zeta by its layout name; "" if unknown)."""
+    if name in ("x", "y", "s"):
+        return "m"
+    if name == "th2":
+        return "m" if system == "nhh" else "rad"
+    if name in ("theta", "th1", "th3", "psi"):
+        return "rad"
+    if name in ("v", "sdot"):
+        return "m/s"
+    if name == "th2dot":
+        return "m/s" if system == "nhh" else "rad/s"
+    if name.endswith("dot") or name in ("omega", "u1", "u2"):
+        return "rad/s"
+    return ""
+
+
+def key_units(key: str, system: str = "") -> str:
+    """Unit of an override key's value ("" for gains, whose units vary, and for unknown keys).
+
+    ``system`` matters for ``x0.th2``: the (nh,h) RTR arm's second joint is prismatic (m), the (nh,nh)
+    pendulum's revolute (rad); likewise for the input ``f_2`` (N) of ``plant.tau_max``."""
+    try:
+        k = parse_key(key)
+    except InputError:
+        return ""
+    group, name = k.group, k.name
+    if group == "init":
+        return {"l": "m", "s": "m", "theta_err": "rad"}.get(name, "")
+    if group == "x0":
+        return _state_units(name, system)
+    if group == "path":
+        return PATH_PARAM_UNITS.get(name, "")
+    if group == "noise":
+        if name == "seed":
+            return "1"
+        if k.item is not None:  # noise.sigma.th3: the coordinate's unit
+            return _state_units(k.item, system)
+        return ""  # a block of mixed units
+    if group in ("plant", "nominal", "params"):
+        if name == "tau_max":
+            items = k.item.split("+") if k.item else ([] if system == "nhnh" else ["f_2"])
+            if "f_2" in items:
+                return "N" if k.item == "f_2" else "N m or N"
+            return "N m"
+        if name.startswith("m"):
+            return "kg"
+        if name.startswith("I"):
+            return "kg m^2"
+        if name.startswith(("l", "r", "b", "d")):
+            return "m"
+    return ""

@@ -25,6 +25,7 @@ from ._pytree import frozen, leaf_names
 from .choices import SCENARIOS
 from .errors import InputError
 from .keys import PATH_PARTS, Key, parse_key
+from .models.mobile_manipulator import POSITIVE_PARAMS
 from .paths import frenet, kind_of
 from .systems import System, get_system
 from .systems.base import SEED_LIMIT, Sensor
@@ -73,8 +74,8 @@ def _lambda_matrix(key, nums):
         M = np.diag(nums)
     elif len(nums) == 4:
         M = np.array(nums).reshape(2, 2)
-        if not np.allclose(M, M.T):
-            raise InputError(f"{key}: Lambda must be symmetric, got {nums}")
+        if M[0, 1] != M[1, 0]:  # exactly: the theory (Lambda > I/2) is about a symmetric Lambda
+            raise InputError(f"{key}: Lambda must be symmetric (entries 2 and 3 equal), got {nums}")
     else:
         raise InputError(f"{key}: Lambda takes 1 (times I), 2 (diagonal) or 4 (2x2) numbers, got {len(nums)}")
     return jnp.asarray(M)
@@ -280,8 +281,13 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
 
     ``overrides``: a mapping ``{"gains.K2": "10", ...}`` or a list of
     ``"KEY=VALUE"`` strings. Raises InputError naming the key for an unknown
-    group, name, or a malformed value. Order: ``path.*``, then ``x0.*``, then
-    ``init.*`` (placed on the new path), the rest in any order.
+    group, name, or a malformed value, and for a physical parameter that must be
+    positive (masses, inertias, lengths, wheel radius, half track:
+    :data:`jaxmm.models.mobile_manipulator.POSITIVE_PARAMS`) set to zero or less.
+    Gains are not judged: gains outside the theorems' sufficient conditions are
+    allowed (:func:`jaxmm.systems.theory.violated` says which they violate);
+    Lambda must be symmetric, but may be indefinite. Order: ``path.*``, then
+    ``x0.*``, then ``init.*`` (placed on the new path), the rest in any order.
     """
     system = get_system(system)
     x0 = np.array(sc.x0, dtype=float)
@@ -341,6 +347,8 @@ def apply_overrides(sc: Scenario, system: str | System, overrides) -> Scenario:
             x0[system.state_names.index(k.name)] = v
             pose_set = pose_set or k.name in system.state_names[:3]
         else:
+            if k.name in POSITIVE_PARAMS and not v > 0:
+                raise InputError(f"{text} = {value}: {POSITIVE_PARAMS[k.name]} must be positive")
             for g in ("plant", "nominal") if k.group == "params" else (k.group,):
                 parts[g][k.name] = v
     if paths:
@@ -423,3 +431,215 @@ def set_gains(gains, keys, values):
         else:
             changes[k.name] = v
     return dataclasses.replace(gains, **changes)
+
+
+def task_keys(keys) -> bool:
+    """Whether overrides by ``keys`` can change the task from run to run (a path number, the noise, a start
+    requested in Frenet coordinates (its ``start_margin``) or a pose replacing one): then each run has its own."""
+    for key in keys:
+        k = parse_key(key) if isinstance(key, str) else key
+        if k.group in ("path", "noise", "init") or (k.group == "x0" and k.name in ("x", "y", "theta")):
+            return True
+    return False
+
+
+def _by_loop(system: System, cols: dict) -> bool:
+    """Whether :func:`batch_overrides` builds these columns run by run (apply_overrides per run, stacked).
+
+    Kept for the cases whose checks couple several numbers of one run, which the array form does not repeat: a
+    path that is no registered kind (a user curve: apply_overrides names the error) and the unit vectors u, w of
+    a spatial circle (they must stay orthonormal together)."""
+    for k in cols:
+        if k.group == "path" and k.name in ("u", "w"):
+            return True
+    return False
+
+
+def batch_overrides(sc: Scenario, system: str | System, columns: dict) -> dict:
+    """Batched Simulator.run arguments: ``sc`` with ``columns`` = {key: (B,) values} applied run by run.
+
+    The same values :func:`apply_overrides` gives each run, bit for bit (scalar keys only: ``gains.Lambda``
+    takes one number per run, times I; ``plant.tau_max`` one limit for every input), built as arrays at once: a
+    sweep's chunk of a few hundred runs costs milliseconds, not the seconds of one scenario per run. Returns
+    dict(x0 (B, n_x), gains, plant, nominal (leaves (B, ...)), task): the task is ``sc.task``, shared, unless a
+    key can change it (:func:`task_keys`: ``path.*``, ``noise.*``, ``init.*``, a pose ``x0.x/y/theta``); then
+    every leaf carries the batch axis, as the stacked tasks of one scenario per run would.
+    """
+    system = get_system(system)
+    cols = {parse_key(k): np.asarray(v, dtype=float).reshape(-1) for k, v in columns.items()}
+    sizes = {v.shape[0] for v in cols.values()}
+    if len(sizes) > 1:
+        raise InputError(f"batch_overrides: columns of different lengths {sorted(sizes)}")
+    B = sizes.pop() if sizes else 1
+    for k in cols:
+        _check_name(k, system, sc)
+    paths = {k.part for k in cols if k.group == "path"}
+    if _by_loop(system, cols) or any(kind_of(path_of(sc, p), path_kinds(system, p)) is None for p in paths):
+        texts = [k.text for k in cols]
+        scs = [apply_overrides(sc, system, {t: float(v[i]) for t, v in zip(texts, cols.values(), strict=True)})
+               for i in range(B)]  # fmt: skip
+        varies = task_keys(cols)
+        return dict(x0=np.stack([np.asarray(s.x0) for s in scs]), gains=_stack([s.gains for s in scs]),
+                    plant=_stack([s.plant for s in scs]), nominal=_stack([s.nominal for s in scs]),
+                    task=_stack([s.task for s in scs]) if varies else sc.task)  # fmt: skip
+
+    def tile(obj):
+        return {f: np.broadcast_to(np.asarray(getattr(obj, f), dtype=float), (B, *np.shape(getattr(obj, f)))).copy()
+                for f in leaf_names(obj) if getattr(obj, f) is not None}  # fmt: skip
+
+    x0 = np.broadcast_to(np.asarray(sc.x0, dtype=float), (B, system.n_x)).copy()
+    parts = {"gains": tile(sc.gains), "plant": tile(sc.plant), "nominal": tile(sc.nominal)}
+    init, noise, path_cols = {}, [], {}
+    pose_set = False
+    tau_max = None
+    for k, v in cols.items():
+        if k.group == "init":
+            init[k.name] = v
+        elif k.group == "x0":
+            x0[:, system.state_names.index(k.name)] = v
+            pose_set = pose_set or k.name in system.state_names[:3]
+        elif k.group == "gains" and k.name == "Lambda" and k.entry is None:
+            parts["gains"]["Lambda"] = v[:, None, None] * np.eye(2)
+        elif k.group == "noise":
+            noise.append((k, v))
+        elif k.group == "path":
+            path_cols.setdefault(k.part, []).append((k, v))
+        elif k.name == "tau_max":
+            if tau_max is None:
+                base = np.full(len(system.tau_names), np.inf) if sc.plant.tau_max is None else sc.plant.tau_max
+                tau_max = np.broadcast_to(np.asarray(base, dtype=float), (B, len(system.tau_names))).copy()
+            names = k.item.split("+") if k.item is not None else system.tau_names
+            for name in names:
+                tau_max[:, system.tau_names.index(name)] = v
+            if not np.all(tau_max > 0):
+                raise InputError(f"{k.text}: torque limits must be positive (inf: none), got {v[~(v > 0)][0]}")
+    for k, v in cols.items():  # diagonal entries after whole matrices, as apply_overrides
+        if k.group == "gains" and k.entry is not None:
+            parts["gains"][k.name][:, k.entry, k.entry] = v
+        elif k.group in ("gains", "plant", "nominal", "params") and k.name == "tau_max":
+            continue
+        elif k.group in ("gains", "plant", "nominal", "params") and not (k.group == "gains" and k.name == "Lambda"):
+            if k.group != "gains" and k.name in POSITIVE_PARAMS and not np.all(v > 0):
+                raise InputError(f"{k.text} = {v[~(v > 0)][0]}: {POSITIVE_PARAMS[k.name]} must be positive")
+            for g in ("plant", "nominal") if k.group == "params" else (k.group,):
+                parts[g][k.name] = v.copy()
+    if tau_max is not None:  # the nominal parameters mirror the plant's limits (the controller never reads them)
+        parts["plant"]["tau_max"], parts["nominal"]["tau_max"] = tau_max, tau_max.copy()
+    out = {g: dataclasses.replace(getattr(sc, g), **parts[g]) for g in parts}
+    if not task_keys(cols):
+        return dict(x0=x0, **out, task=sc.task)
+    task = _tile_tree(sc.task, B)
+    for part, items in path_cols.items():
+        task = _batch_path_keys(task, system, part, items, B)
+    if init:
+        x0, margin = _platform_from_frenet_batch(x0, task.platform_path, init)
+        task = dataclasses.replace(task, start_margin=margin)
+    elif pose_set:  # the start is a pose again, not a Frenet request
+        task = dataclasses.replace(task, start_margin=np.full(B, np.inf))
+    if noise:
+        task = dataclasses.replace(task, sensor=_batch_noise(task.sensor, system, noise, B))
+    return dict(x0=x0, **out, task=task)
+
+
+def _stack(objs):
+    """Stack same-kind pytrees into one batched pytree (:func:`jaxmm.simulate.stack`, which is a layer above)."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *objs)
+
+
+def _tile_tree(tree, B: int):
+    """Every leaf of ``tree`` as a float64 NumPy array with a leading axis of ``B`` copies."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: np.broadcast_to(np.asarray(a, dtype=float), (B, *np.shape(a))).copy(),
+                                  tree)  # fmt: skip
+
+
+def _batch_path_keys(task, system: System, part: str, items: list, B: int):
+    """``task`` (leaves (B, ...)) with the ``path.PART.*`` columns ``items`` [(Key, (B,) values)] applied, checked
+    as :meth:`jaxmm.paths.PathKind.build` checks one run's path."""
+    path = getattr(task, _path_field(part))
+    kind = kind_of(path, path_kinds(system, part))
+    changes, s_max = {}, None
+    for k, v in items:
+        if k.name == "s_max":
+            if not hasattr(task, "s_max") or part != "arm":
+                raise InputError(f"path.{part}.s_max: only the (nh,h) arm path has an end s_max")
+            s_max = v
+            continue
+        p = kind.param(k.name)
+        if p is None:
+            raise InputError(f"path.{part}: {k.name!r}: a {kind.name} path has parameters "
+                             f"{[q.name for q in kind.params]}{' and direction' if kind.directed else ''}")  # fmt: skip
+        if k.entry is not None and p.size == 0:
+            raise InputError(f"path.{part}.{k.name}_N: {k.name!r} is not a vector parameter of the {part} path")
+        if k.entry is None and p.size != 0:
+            raise InputError(f"path.{part}: {k.name}: expected {p.size} numbers, got one")
+        if k.entry is not None and k.entry >= p.size:
+            raise InputError(f"path.{part}.{k.name}_{k.entry + 1}: {k.name} has {p.size} components")
+        arr = changes.get(k.name, np.array(getattr(path, k.name), dtype=float))
+        if k.entry is None:
+            arr = v.copy()
+        else:
+            arr[:, k.entry] = v
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"path.{part}: {kind.name} path: {k.name}: expected finite numbers")
+        if p.positive and not np.all(arr > 0):
+            raise InputError(f"path.{part}: {kind.name} path: {k.name} must be positive, got {arr[~(arr > 0)][0]!r}")
+        changes[k.name] = arr
+    if changes:
+        task = dataclasses.replace(task, **{_path_field(part): dataclasses.replace(path, **changes)})
+    if s_max is not None:
+        task = dataclasses.replace(task, s_max=s_max.copy())
+    return task
+
+
+def _batch_noise(sensor, system: System, items: list, B: int):
+    """:func:`_apply_noise` for every run: a Sensor of leaves (B, ...) from ``sensor`` (batched, or None: zero
+    noise, seed 0) and the ``noise.*`` columns ``items`` [(Key, (B,) values)], in order."""
+    names = _sensor_names(system)
+    nq, n = len(system.q_names), len(names)
+    if sensor is None:
+        seed, sigma, bias = np.zeros(B), np.zeros((B, n)), np.zeros((B, n))
+    else:
+        seed, sigma, bias = (np.array(a, dtype=float) for a in (sensor.seed, sensor.sigma, sensor.bias))
+    blocks = {"q": slice(0, nq), "zeta": slice(nq, n)}
+    for k, v in items:
+        if k.name == "seed":
+            bad = (v != np.floor(v)) | ~((v >= 0) & (v < SEED_LIMIT))
+            if np.any(bad):
+                raise InputError(f"{k.text}: expected a whole number 0 <= seed < 2^24, got {[v[bad][0]]}")
+            seed = v.copy()
+            continue
+        target = sigma if k.name.startswith("sigma") else bias
+        if k.item is not None:
+            if k.item not in names:
+                extra = " (a controller state: never measured)" if k.item in system.ctrl_names else ""
+                raise InputError(f"unknown key {k.text!r}: {k.item!r} is not a coordinate of q or zeta of "
+                                 f"{system.name}{extra}; expected one of {list(names)}")  # fmt: skip
+            target[:, names.index(k.item)] = v
+        else:
+            target[:, blocks[k.name.split("_")[1]]] = v[:, None]
+        if k.name.startswith("sigma") and np.any(sigma < 0):
+            raise InputError(f"{k.text}: standard deviations must be >= 0, got {[v[v < 0][0]]}")
+    return Sensor(seed=seed, sigma=sigma, bias=bias, sample=np.zeros((B, n)))
+
+
+def _platform_from_frenet_batch(x0, path, init: dict):
+    """:func:`_platform_from_frenet` for every row of ``x0`` (B, n_x), ``init`` = {name: (B,) values}, ``path``
+    with leaves (B, ...) (each run's own): (x0, the requests' 1 - c l (B,))."""
+    import jax
+
+    fr = jax.vmap(frenet)(path, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2]))
+    s = init.get("s", np.asarray(fr.s, dtype=float))
+    l = init.get("l", np.asarray(fr.l, dtype=float))
+    th = init.get("theta_err", np.asarray(fr.theta, dtype=float))
+    s_j = jnp.asarray(s)
+    th_r = np.asarray(jax.vmap(lambda q, u: q.tangent_angle(u))(path, s_j), dtype=float)
+    p = np.asarray(jax.vmap(lambda q, u: q.position(u))(path, s_j), dtype=float)
+    curv = np.asarray(jax.vmap(lambda q, u: q.curvature(u))(path, s_j), dtype=float)
+    p = p + l[:, None] * np.stack([-np.sin(th_r), np.cos(th_r)], axis=1)
+    out = np.array(x0, dtype=float)
+    out[:, 0], out[:, 1], out[:, 2] = p[:, 0], p[:, 1], th_r + th
+    return out, 1.0 - curv * l

@@ -48,6 +48,11 @@ METRICS = {
     "lyapunov_peak_increase": Metric((), "mixed", "largest one-step increase of the Lyapunov function"),
     "lyapunov0": Metric((), "mixed", "Lyapunov function at t = 0"),
     "max_lam_dt": Metric((), "1", "largest |lambda dt| RK4 met (stability bound 2.78)"),
+    "unresolved_lam_dt": Metric(
+        (),
+        "1",
+        "|lambda dt| at the first step beyond RK4's bound 2.78, before it could spoil the state (0: never beyond)",
+    ),
     "outcome": Metric((), "1", "outcome class (jaxmm.outcomes.OUTCOMES)", integer=True),
     "flags": Metric((), "1", "diagnostic flags met (bitmask, jaxmm.outcomes.FLAG_NAMES)", integer=True),
     "peak_tau": Metric(("tau",), "N m or N", "largest |input| applied"),
@@ -96,6 +101,7 @@ class Accumulator:
     lyap_increases: jax.Array  # int32
     lyap_peak_increase: jax.Array  # largest V_{n+1} - V_n seen
     max_lam_dt: jax.Array
+    lam_dt_unresolved: jax.Array  # |lambda dt| at first_unresolved (0: never): the stiffness that broke RK4
     first_unresolved: jax.Array  # int32, first step with |lambda dt| > RK4_STABILITY_BOUND (-1: never)
     first_blowup: jax.Array  # int32, first step with an error > diverge_factor * max(initial error, tol) (-1: never)
     tail_sq: jax.Array  # (2,) sum of error^2 over the tail
@@ -110,6 +116,7 @@ def init(n_tau: int, dtype) -> Accumulator:
         last_above=jnp.full(2, -1, jnp.int32), ls=jnp.zeros((5, 2), dtype),
         lyap0=jnp.array(jnp.nan, dtype), lyap_prev=jnp.array(jnp.nan, dtype), lyap_increases=jnp.array(0, jnp.int32),
         lyap_peak_increase=jnp.array(-jnp.inf, dtype), max_lam_dt=jnp.zeros((), dtype),
+        lam_dt_unresolved=jnp.zeros((), dtype),
         first_unresolved=jnp.array(-1, jnp.int32), first_blowup=jnp.array(-1, jnp.int32),
         tail_sq=z2, tail_n=jnp.zeros(2, jnp.int32), saturated=jnp.zeros(n_tau, jnp.int32),
     )  # fmt: skip
@@ -143,6 +150,9 @@ def update(acc: Accumulator, step, x, info, *, dt, t_tail, cfg: SummaryConfig, s
         lyap_increases=acc.lyap_increases + increased.astype(jnp.int32),
         lyap_peak_increase=jnp.fmax(acc.lyap_peak_increase, jnp.where(jnp.isfinite(dV), dV, -jnp.inf)),
         max_lam_dt=jnp.fmax(acc.max_lam_dt, info.stiffness * dt),
+        lam_dt_unresolved=jnp.where(
+            (acc.first_unresolved < 0) & unresolved, info.stiffness * dt, acc.lam_dt_unresolved
+        ),
         first_unresolved=first(acc.first_unresolved, unresolved),
         first_blowup=first(acc.first_blowup, blown),
         tail_sq=acc.tail_sq + jnp.where(in_tail, err, 0.0) ** 2,
@@ -160,7 +170,9 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     convergence rate, 1/s; NaN with fewer than 3 samples above the floor), ``tail_rms_error`` ((2,): the RMS
     of the error norm over the same tail, the steady-state level; NaN without a finite sample),
     ``lyapunov_increase_fraction`` (of steps), ``lyapunov_peak_increase``,
-    ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``outcome`` (code, see
+    ``lyapunov0`` (the Lyapunov function at t = 0), ``max_lam_dt``, ``unresolved_lam_dt`` (|lambda dt| at the
+    first step beyond RK4's bound: the step dt * 2.78 * safety / unresolved_lam_dt would have resolved that
+    stiffness; max_lam_dt may be far larger once the state has blown up), ``outcome`` (code, see
     :mod:`jaxmm.outcomes`), plus the diagnostics' fields and ``saturation_fraction`` ((n_tau,): the fraction
     of the n_steps + 1 evaluations, each step's start and the end, where the input was at its limit): the entries
     of :data:`METRICS`, in order.
@@ -179,13 +191,17 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
         acc.err_final > cfg.diverge_factor * jnp.maximum(acc.err0, cfg.tol)
     )
     # The class is the cause met first: the earliest flag decides (a momentary
-    # pass near a J singularity that still converges stays "converged").
+    # pass near a J singularity that still converges stays "converged"; one met
+    # only after the errors blew up does not count).
     fs = d.first_step
     big = jnp.iinfo(jnp.int32).max
     first = lambda bit: jnp.where(fs[bit] >= 0, fs[bit], big)  # noqa: E731
     t_nonfinite = first(0)
     t_frenet = jnp.minimum(first(1), first(2))
-    t_singular = jnp.where(converged, big, first(3))
+    t_blow = jnp.where(acc.first_blowup >= 0, acc.first_blowup, big)
+    # A singularity met after the errors blew up is a consequence, not the cause: a state thrown about by a
+    # divergence passes through det K_l = 0 (or det J = 0) on the way (seen between steps, diagnostics.update).
+    t_singular = jnp.where(converged | (t_blow < first(3)), big, first(3))
     earliest = jnp.minimum(jnp.minimum(t_nonfinite, t_frenet), t_singular)
     flagged_outcome = jnp.where(
         t_singular == earliest, SINGULAR, jnp.where(t_frenet == earliest, LEFT_FRENET, DIVERGED)
@@ -194,7 +210,6 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     # still sane: a genuine divergence drives the stiffness estimate up too, but
     # only after the errors have blown up (or the state has gone non-finite).
     t_unres = jnp.where(acc.first_unresolved >= 0, acc.first_unresolved, big)
-    t_blow = jnp.where(acc.first_blowup >= 0, acc.first_blowup, big)
     unresolved = (t_unres < big) & (t_unres <= jnp.minimum(t_blow, earliest))
     outcome = jnp.where(
         unresolved,
@@ -206,7 +221,8 @@ def finalize(acc: Accumulator, *, dt, n_steps: int, cfg: SummaryConfig) -> dict:
     return dict(
         initial_error=acc.err0, final_error=acc.err_final, peak_error=acc.err_peak, settling_time=settling, rate=rate,
         tail_rms_error=tail_rms, lyapunov_increase_fraction=acc.lyap_increases.astype(dtype) / max(n_steps, 1),
-        lyapunov_peak_increase=acc.lyap_peak_increase, lyapunov0=acc.lyap0, max_lam_dt=acc.max_lam_dt, outcome=outcome,
+        lyapunov_peak_increase=acc.lyap_peak_increase, lyapunov0=acc.lyap0, max_lam_dt=acc.max_lam_dt,
+        unresolved_lam_dt=acc.lam_dt_unresolved, outcome=outcome,
         flags=d.flags, peak_tau=d.peak_tau, saturation_fraction=acc.saturated.astype(dtype) / (n_steps + 1),
         max_kl_norm=d.max_kl_norm, min_rcond=d.min_rcond,
         min_margin_platform=d.min_margin_platform, min_margin_arm=d.min_margin_arm,

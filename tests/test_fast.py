@@ -15,6 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TOL
+from helpers import random_states as _random_inputs
+from helpers import rel as _rel
 
 import jaxmm
 from jaxmm import fastpath as codegen
@@ -30,7 +33,6 @@ SETTINGS = Settings(cache_dir=Path(tempfile.mkdtemp(prefix="jaxmm_test_fast_")))
 HAVE_C = C.probe(SETTINGS.closed_form_dir) is None
 needs_c = pytest.mark.skipif(not HAVE_C, reason=f"no working C compiler: {C.probe(SETTINGS.closed_form_dir)}")
 BACKENDS = ["xla", pytest.param("c", marks=needs_c)]
-TOL = 1e-12  # the generated form against the reference (relative, with an absolute floor of 1)
 
 
 def _field(S_, mode, example, backend="auto", exact=True, coriolis="christoffel"):
@@ -42,22 +44,6 @@ def _field(S_, mode, example, backend="auto", exact=True, coriolis="christoffel"
 def _form(S_, mode, example, exact=True):
     return fields.closed_form_of(S_, mode=mode, coriolis="christoffel", correction=True, exact_model=exact,
                                  example=example, settings=SETTINGS)  # fmt: skip
-
-
-def _rel(a, b):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    both_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
-    with np.errstate(invalid="ignore"):  # inf - inf where both are +inf (no arm Frenet frame): masked
-        err = np.where(both_inf, 0.0, np.abs(a - b) / (1.0 + np.abs(a)))
-    return float(np.max(err)) if err.size else 0.0
-
-
-def _random_inputs(system, n, seed):
-    rng = np.random.default_rng(seed)
-    x0 = np.asarray(system.paper_state())
-    xs = x0 + rng.normal(0.0, 0.3, (n, x0.size))
-    xs[:, len(system.q_names) :] = rng.normal(0.0, 0.5, (n, x0.size - len(system.q_names)))
-    return jnp.asarray(xs)
 
 
 CONFIGS = [("nhnh", "dynamic"), ("nhnh", "kinematic"), ("nhh", "dynamic"), ("nhh", "kinematic")]
@@ -359,3 +345,25 @@ def test_gradient_through_the_c_field_under_vmap_and_scan_equals_the_xla_form():
     c_val, c_grad = objective(_field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)), "c"))
     x_val, x_grad = objective(_field(S_, "kinematic", (S_.paper_state(), (g, p, p, task)), "xla"))
     assert _rel(c_val, x_val) < 1e-13 and _rel(c_grad, x_grad) < 1e-12 and abs(float(c_grad)) > 1e-3
+
+
+@needs_c
+def test_lane_width_is_chosen_by_timing_where_the_cpu_offers_several(tmp_path, monkeypatch):
+    """With two candidate widths (as on AVX-512 or 128-bit SIMD), the kernel is timed at each once per CPU and
+    kernel, the choice remembered; kernels built at the chosen width give the same numbers."""
+    f = lambda x: (jnp.sin(x) * x + jnp.sqrt(x * x + 1.0),)  # noqa: E731
+    form = codegen.closed_form(f, jnp.zeros(3), name="lanes_probe")
+    monkeypatch.setattr(C, "lane_widths", lambda flags=None: (2, 4))
+    from jaxmm.fastpath.ffi import lanes_for
+
+    w = lanes_for(form, tmp_path)
+    assert w in (2, 4)
+    memo = __import__("json").loads((tmp_path / "lanes.json").read_text())
+    assert list(memo.values()) == [w]
+    monkeypatch.setattr(C, "build", lambda *a, **k: pytest.fail("timed again"))
+    assert lanes_for(form, tmp_path) == w  # remembered, not rebuilt
+    monkeypatch.undo()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 3)))
+    got = jax.vmap(build_kernels(form, tmp_path))(x)
+    np.testing.assert_allclose(got[0], f(x)[0], rtol=1e-14, atol=1e-15)
+    assert C.lane_widths("flags : fpu sse2 avx2") == (4,) and C.lane_widths("Features : neon") == (2, 4)

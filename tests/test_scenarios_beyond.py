@@ -217,6 +217,7 @@ def _circle_sc(R, direction, overrides=(), system="nhnh"):
     return apply_overrides(sc, system, list(overrides))
 
 
+@pytest.mark.slow  # 10 s; the same linearisation is checked end to end by the rate test below
 def test_linearised_error_dynamics_on_a_circle_are_those_of_a_line():
     """In the Frenet chart of a circle (curvature c), l' = v sin th~ and th~' = omega - c v cos th~ / (1 - c l);
     with Samson's omega_r the curvature terms cancel exactly: th~' = -k2 v l sinc th~ - k3 th~, whose linearisation
@@ -240,7 +241,7 @@ def test_linearised_error_dynamics_on_a_circle_are_those_of_a_line():
 
             return jax.jvp(fr, (x[:3],), (xdot[:3],))[1]
 
-        J = np.asarray(jax.jacfwd(err_rate)(jnp.zeros(2)))
+        J = np.asarray(jax.jit(jax.jacfwd(err_rate))(jnp.zeros(2)))  # compiled: op by op takes 30 s
         v, k2, k3 = float(g.v), float(g.k2), float(g.k3)
         np.testing.assert_allclose(J, [[0.0, v], [-k2 * v, -k3]], atol=1e-12)
 
@@ -504,11 +505,17 @@ def test_sweep_runs_and_stores_the_start_margin(tmp_path):
     ds = open_results(tmp_path / "out")
     assert json.loads(ds.attrs["paths"])["platform"]["kind"] == "circle" and ds.attrs["limits"] == 1
     assert ds.attrs["noise"] == 1 and ds.attrs["rhs"].startswith("generated")
-    m = ds["start_margin"].isel({"plant.tau_max.tau_R": 0}).values
-    out = ds["outcome"].isel({"plant.tau_max.tau_R": 0}).values
+    m = ds["start_margin"].isel(plant_tau_max_tau_R=0).values  # dimensions are named for keyword selection
+    out = ds["outcome"].isel(plant_tau_max_tau_R=0).values
+    assert ds["plant_tau_max_tau_R"].attrs["key"] == "plant.tau_max.tau_R"
     np.testing.assert_array_equal(out[m <= 0], LEFT_FRENET)
     assert not np.any(out[m > 0] == LEFT_FRENET)
     assert ds["saturation_fraction"].dims[-1] == "tau" and ds["tail_rms_error"].dims[-1] == "subsystem"
+    # the store's conventions hold for what issue 14 adds: units and long names on every variable and coordinate
+    for name, v in ds.variables.items():
+        assert v.attrs.get("units") and v.attrs.get("long_name"), name
+    assert ds["path_platform_radius"].attrs["units"] == "m" and ds["plant_tau_max_tau_R"].attrs["units"] == "N m"
+    assert ds["start_margin"].attrs["units"] == "1" and ds["saturation_fraction"].attrs["units"] == "1"
     # the report draws what the sweep adds: the ROA over init.l x the radius, faceted by the limit axis, the
     # steady-state level and the time at the limit against each axis, the best gains under each limit
     from jaxmm.report import render

@@ -25,13 +25,22 @@ What is emitted, from the same SymPy expressions as the Python closed form
   argument), a fused classical RK4 step (:func:`step_source`): the
   all-outputs block at the step's start and the first-output block for
   stages 2-4, with the stage updates in C. One call per step instead of
-  four: measured 0.39 -> 0.34 us per (nh,h) rollout-step on one core.
+  four: measured 0.39 -> 0.34 us per (nh,h) rollout-step on one core;
+- the multi-step kernel (:func:`steps_source`, ``kernels/steps.c.in``): many
+  such steps per call with the summaries' update folded in after each step's
+  first stage, itself generated from :func:`jaxmm.summaries.update` (integer
+  flags and step indices held exactly as doubles, bit operations on them), the
+  state and accumulators kept in locals for the whole call, the decimated
+  trajectory written once per save point. XLA's per-step loops (the summaries
+  were about 24 small elementwise loops per step) and per-call costs vanish.
 
-sin, cos and atan2 are ports of :mod:`jaxmm.fastmath` (same coefficients,
+sin, cos and atan2 are ports of :mod:`jaxmm.fastpath.fastmath` (same coefficients,
 same reduction; within a few ulp of libm), so they vectorise too. Compiled
-with ``-O2 -march=native -fno-math-errno -fno-trapping-math`` and no
-``-ffast-math``: NaN and infinity keep their IEEE meaning (the diagnostics
-rely on them), only FMA contraction may change the last bits. Shared
+with ``-O2 -march=native -fno-math-errno -fno-trapping-math
+-fassociative-math -fno-signed-zeros`` (see ``_FLAGS``: reassociation is
+measured and harmless) and no ``-ffinite-math-only``: NaN and infinity keep
+their IEEE meaning (the diagnostics rely on them). The vector width (BLK) is
+chosen for the CPU at run time (:func:`lane_widths`, :func:`choose_lanes`). Shared
 libraries are cached next to the generated Python
 (``Settings.closed_form_dir``), keyed by the source, the compiler command
 and the CPU, so a different machine never loads a library built for another
@@ -58,7 +67,7 @@ import sympy as sp
 from . import emit
 from . import symbolic as S
 
-BLK = 4  # rollouts per block: one AVX2 float64 vector (measured faster than 8 lanes of AVX-512 here)
+BLK = 4  # default rollouts per block (one AVX2 float64 vector); lane_widths() picks per CPU
 # Bump when kernel_source's output changes (the block functions and handlers are cached with the Python source).
 C_VERSION = 6  # (the prelude is not part of it: it is prepended at build time, keyed there)
 
@@ -74,13 +83,22 @@ def _kernel_file(name: str) -> str:
 # algorithms (same constants and steps; that module cites them).
 PRELUDE = _kernel_file("prelude.h")
 PRELUDE_HEADER = f"#define BLK {BLK}\n{PRELUDE}\n"
+
+
+def prelude_header(blk: int = BLK) -> str:
+    """The prelude for ``blk`` rollouts per vector."""
+    return f"#define BLK {int(blk)}\n{PRELUDE}\n"
+
+
 _HANDLER = string.Template(_kernel_file("handler.c.in"))
 _STEP = string.Template(_kernel_file("step.c.in"))
+_STEPS = string.Template(_kernel_file("steps.c.in"))
 
 _CFUNCS = {
     sp.sin: "vsin", sp.cos: "vcos", sp.tan: "vtan", sp.exp: "vexp", sp.log: "vlog", sp.tanh: "vtanh",
     S.Abs: "vfabs", S.Sqrt: "vsqrt", S.Sign: "vsign", S.Floor: "vfloor", S.Acos: "vacos", S.Asin: "vasin",
-    S.Atan: "vatan", S.Atan2: "vatan2", S.Fmod: "vfmod", S.Max: "vmax", S.Min: "vmin",
+    S.Atan: "vatan", S.Atan2: "vatan2", S.Fmod: "vfmod", S.Max: "vmax", S.Min: "vmin", S.BitOr: "vbitor",
+    S.BitAnd: "vbitand",
 }  # fmt: skip
 _BOOL = (S.Lt, S.Le, S.Gt, S.Ge, S.Eq, S.Ne, S.And, S.Or, S.Not, S.IsFinite)
 
@@ -192,9 +210,44 @@ def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     return block + _handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
 
 
+def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, upd_in_shapes, upd_out_shapes,
+                 m_rows: int) -> str:  # fmt: skip
+    """C source of ``{name}_ffi``: many RK4 steps per call with the summaries folded in after each step's first
+    stage, over up to ``m_rows`` save intervals (``kernels/steps.c.in``), from the block functions of ``{rhs}``
+    (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`kernel_source`, arguments (x, *args), outputs
+    (xdot, info leaves...)) and ``{upd}`` (the summaries' update: arguments (acc leaves..., step, x, info
+    leaves..., dt, t_tail), outputs the acc leaves).
+
+    The kernel's arguments are (x, acc leaves..., step, args leaves..., dt, t_tail, n, n_intervals); its results
+    (x after the intervals, acc leaves..., xs (m_rows, n_x), taus (m_rows, n_tau)). ``info``'s first leaf must be
+    the applied torque.
+    """
+    n_x = _size(rhs_in_shapes[0])
+    n_args = sum(_size(sh) for sh in rhs_in_shapes[1:])
+    n_rhs_out = sum(_size(sh) for sh in rhs_out_shapes)
+    n_info = n_rhs_out - n_x
+    n_acc = sum(_size(sh) for sh in upd_out_shapes)
+    acc_shapes = list(upd_out_shapes)
+    if sum(_size(sh) for sh in upd_in_shapes) != n_acc + 1 + n_x + n_info + 2:
+        raise ValueError(f"{upd}: its arguments are not (acc, step, x, info, dt, t_tail) of {rhs}")
+    n_tau = _size(rhs_out_shapes[1])
+    block = _STEPS.substitute(name=name, n_x=n_x, n_acc=n_acc, n_args=n_args, n_rhs_out=n_rhs_out, n_info=n_info,
+                              tau_offset=n_x, n_tau=n_tau, m_rows=m_rows, rhs=rhs, upd=upd)  # fmt: skip
+    in_shapes = [rhs_in_shapes[0], *acc_shapes, (), *rhs_in_shapes[1:], (), (), (), ()]
+    out_shapes = [rhs_in_shapes[0], *acc_shapes, (m_rows, n_x), (m_rows, n_tau)]
+    n_in = n_x + n_acc + 1 + n_args + 4
+    return block + _handler(name, n_in, n_x + n_acc + m_rows * (n_x + n_tau), in_shapes, out_shapes)
+
+
 # --- building and loading ---------------------------------------------------------------------------------------
 
-_FLAGS = ("-O2", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=gnu11")
+# No -ffast-math: its -ffinite-math-only would let the compiler assume away the NaN and infinity the diagnostics
+# detect. Of its parts, reassociation (-fassociative-math, which needs -fno-signed-zeros and -fno-trapping-math) is
+# what makes long expression chains fast: measured 0.70 -> 0.54 us per (nh,nh) dynamic rollout-step on one core
+# (BENCHMARKS.md), results within rounding of the reference (tests/test_fast.py, 1e-12). Its one semantic change is
+# the sign of a zero result, which decides atan2 only on the exact negative real axis (y = +-0, x < 0).
+_FLAGS = ("-O2", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fassociative-math", "-fno-signed-zeros",
+          "-fPIC", "-shared", "-std=gnu11")  # fmt: skip
 _LOCK = threading.Lock()  # one build and one registration at a time (a sweep runs a thread per device)
 _REGISTERED: dict[str, tuple] = {}  # FFI target name -> (library path, the loaded ctypes.CDLL: kept loaded)
 
@@ -208,30 +261,46 @@ def compiler(cc: str | None = None) -> str | None:
     return None
 
 
-def _cpu_tag() -> str:
-    """What -march=native depends on: the machine and its CPU feature flags."""
-    flags = ""
+def cpu_flags() -> str:
+    """The CPU's feature flags as /proc/cpuinfo lists them (platform.processor() elsewhere)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith(("flags", "Features")):
-                flags = line
-                break
+                return line
     except OSError:
-        flags = platform.processor()
-    return hashlib.sha256(f"{platform.machine()}|{flags}".encode()).hexdigest()[:12]
+        pass
+    return platform.processor()
+
+
+def _cpu_tag() -> str:
+    """What -march=native depends on: the machine and its CPU feature flags."""
+    return hashlib.sha256(f"{platform.machine()}|{cpu_flags()}".encode()).hexdigest()[:12]
+
+
+def lane_widths(flags: str | None = None) -> tuple[int, ...]:
+    """The rollouts-per-vector (BLK) worth trying on this CPU, by its widest float64 SIMD registers: AVX-512 (8
+    lanes) tries 4 and 8 (a value in one zmm register, or in one ymm: 4 was faster on an AVX-512 Xeon, but that is
+    measured per kernel, see choose_lanes); AVX/AVX2 (4 lanes) uses 4 (8, two registers per value, measured 3x
+    slower: spills; 2 measured 1.8x slower); 128-bit SIMD (SSE2, NEON) tries 2 and 4."""
+    words = set((flags if flags is not None else cpu_flags()).replace(":", " ").split())
+    if "avx512f" in words:
+        return (4, 8)
+    if "avx" in words or "avx2" in words:
+        return (4,)
+    return (2, 4)
 
 
 class BuildError(RuntimeError):
     """No C compiler, or it failed (the message carries its output)."""
 
 
-def build(kernels: str, name: str, directory: Path, cc: str | None = None) -> Path:
-    """Compile :data:`PRELUDE_HEADER` + ``kernels`` (of :func:`kernel_source`) into a shared library in
+def build(kernels: str, name: str, directory: Path, cc: str | None = None, blk: int = BLK) -> Path:
+    """Compile the prelude for ``blk`` lanes + ``kernels`` (of :func:`kernel_source`) into a shared library in
     ``directory`` with the compiler :func:`compiler` finds for ``cc``, cached by the source, the compiler
     command and the CPU."""
     import jax.ffi
 
-    source = PRELUDE_HEADER + kernels
+    source = prelude_header(blk) + kernels
     cc = compiler(cc)
     if cc is None:
         raise BuildError("no C compiler found (set JAXMM_CC or CC)")
@@ -254,6 +323,57 @@ def _compile(cmd, source, name, directory: Path, out: Path):
         if proc.returncode != 0:
             raise BuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
         os.replace(lib, out)  # atomic: a concurrent process sees the whole library or none
+
+
+_BENCH = r"""
+double jm_bench_lanes(int64_t iters) {
+  vd in[${n_in}], out[${n_out}];
+  for (int i = 0; i < ${n_in}; i++) in[i] = VD(0.3 + 0.01 * i);
+  for (int64_t it = 0; it < iters; it++) { ${block}(in, out); in[0] = in[0] + 1e-300 * out[0]; }
+  return out[0][0];
+}
+"""
+
+
+def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Path, cc: str | None = None) -> int:
+    """The rollouts per vector (BLK) for ``kernels`` on this CPU: the only candidate of :func:`lane_widths`, or
+    the fastest of them on ``block`` (a block function of ``kernels`` with ``n_in`` inputs and ``n_out`` outputs),
+    timed once per CPU and kernel and remembered in ``directory/lanes.json``."""
+    import ctypes as ct
+    import json
+    import time
+
+    widths = lane_widths()
+    if len(widths) == 1:
+        return widths[0]
+    key = f"{_cpu_tag()}:{block}:{hashlib.sha256(kernels.encode()).hexdigest()[:12]}"
+    memo = directory / "lanes.json"
+    try:
+        known = json.loads(memo.read_text())
+    except (OSError, ValueError):
+        known = {}
+    if key in known:
+        return int(known[key])
+    bench = string.Template(_BENCH).substitute(n_in=n_in, n_out=n_out, block=block)
+    cost = {}
+    for w in widths:
+        lib = ct.CDLL(str(build(kernels + bench, f"lanes_{block}", directory, cc, w)))
+        fn = lib.jm_bench_lanes
+        fn.argtypes, fn.restype = [ct.c_int64], ct.c_double
+        fn(50)
+        t0 = time.perf_counter()
+        fn(2000)
+        cost[w] = (time.perf_counter() - t0) / w  # per rollout
+    best = min(cost, key=cost.get)
+    known[key] = best
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tmp = memo.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(known, indent=1))
+        os.replace(tmp, memo)
+    except OSError:
+        pass
+    return best
 
 
 _PROBE: dict = {}

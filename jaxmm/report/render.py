@@ -9,7 +9,7 @@ and writes into ``DIR/report/``:
   its Wilson interval and the certified Lyapunov level c* with samples; a
   convergence-rate heatmap over two gain axes (else over the first two grid
   axes); a line plot per grid axis; the Pareto front of rate against peak
-  input), the rest is said in a "Skipped" list;
+  input; a few representative rollouts, see below), the rest is said in a "Skipped" list;
 - ``report.md``: an index of the figures, the figures as image links, the
   tables (outcome fractions, ROA estimates, Pareto front, best gains, the
   sweep file verbatim) and a provenance footer;
@@ -18,6 +18,14 @@ and writes into ``DIR/report/``:
 
 The document is built once as a list of blocks and written twice, so the two
 files always list the same figures.
+
+Representative rollouts (best, worst, one on each side of an empirical
+boundary: :func:`jaxmm.report.maps.representative_runs`) are picked from the
+Dataset alone, and the report gives the ``jaxmm inspect DIR --at ...`` command
+that re-runs each. Re-running them is the CLI's job (``jaxmm sweep`` and
+``jaxmm report`` do it, into ``DIR/report/rollouts/<name>/``, unless
+``--no-rollouts``); when it passes their figures in (``rollouts``), the report
+embeds each one's error figure next to its command.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import html
 import io
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +58,7 @@ class Table:
 
 @dataclasses.dataclass
 class Block:
-    kind: str  # "h2", "p", "figure", "table", "pre", "list"
+    kind: str  # "h2", "p", "figure", "table", "pre" (TOML), "list" (of strings)
     content: object
     number: int = 0  # figure number
 
@@ -82,7 +91,7 @@ def _unit_text(ds) -> str:
 
 def _overview(ds) -> Table:
     cfg = _json(ds.attrs.get("summary_config"))
-    dims = ", ".join(f"{d} ({ds.sizes[d]}, {M.axis_scale(ds, d) if d != M.SAMPLE else 'Monte-Carlo'})"
+    dims = ", ".join(f"{M.key_of(ds, d)} ({ds.sizes[d]}, {M.axis_scale(ds, d) if d != M.SAMPLE else 'Monte-Carlo'})"
                      for d in M.run_dims(ds))  # fmt: skip
     rows = [
         ["system", str(ds.attrs.get("system", "?"))],
@@ -92,12 +101,46 @@ def _overview(ds) -> Table:
     ]
     keys = M.sampled_keys(ds)
     if keys:
-        rows.append(["sampled keys", ", ".join(keys)])
+        rows.append(["sampled keys", ", ".join(M.key_of(ds, k) for k in keys)])
     rows += [
         ["horizon t_final", f"{M.fmt(ds.attrs.get('t_final', math.nan))} s"],
         ["convergence tolerance", M.fmt(cfg.get("tol", math.nan)) if cfg else "?"],
     ]
-    return Table(["item", "value"], rows, "What was swept.")
+    return Table(["item", "value"], rows)
+
+
+def _step_summary(ds) -> tuple[str, Table | None]:
+    """What step the rollouts ran at, from the Dataset's ``dt``, ``dt_refinements`` and ``outcome``: with
+    dt = "auto", the steps used, how many rollouts were rerun at smaller steps and how many stayed numerically
+    unresolved after the last halving; with a fixed dt, how many it left unresolved."""
+    from ..outcomes import UNRESOLVED
+
+    outcome = np.asarray(ds["outcome"].values).ravel()
+    unresolved = outcome == UNRESOLVED
+    n = outcome.size
+    dt = np.asarray(ds["dt"].values, float).ravel() if "dt" in ds else np.full(n, np.nan)
+    ran = np.isfinite(dt)
+    requested = ds.attrs.get("dt_requested")
+    if str(requested) != "auto":
+        text = (f"Step: fixed, dt = {M.fmt(float(np.nanmax(dt)) if ran.any() else requested)} s for every rollout; "
+                f"{int(unresolved.sum())} of {n} numerically unresolved (RK4 met |lambda dt| beyond 2.78)")  # fmt: skip
+        if unresolved.any():
+            text += '; dt = "auto" (stiffness-aware steps, the default) or a smaller dt would resolve them'
+        return text + ".", None
+    ref = np.asarray(ds["dt_refinements"].values).ravel() if "dt_refinements" in ds else np.zeros(n, int)
+    rerun = ref > 0
+    halvings = int(ref.max()) if ref.size else 0
+    text = (f"Step: dt = \"auto\" (each rollout's from its stiffness at the start, at most "
+            f"{M.fmt(float(ds.attrs.get('dt_max', math.nan)))} s); {int(rerun.sum())} of {n} rollouts were rerun at "
+            f"smaller steps (numerically unresolved along the motion at their first step), and "
+            f"{int((rerun & unresolved).sum())} of those stayed numerically unresolved after the last halving"
+            + (f" ({halvings} halvings at most)" if halvings else "")
+            + (f"; {int(unresolved.sum())} rollouts are numerically unresolved in all" if unresolved.any() else "")
+            + ".")  # fmt: skip
+    steps, counts = np.unique(dt[ran], return_counts=True)
+    rows = [[M.fmt(float(v)), str(int(c)), str(int((rerun & (dt == v)).sum()))]
+            for v, c in zip(steps, counts, strict=True)]  # fmt: skip
+    return text, Table(["RK4 step (s)", "rollouts", "of them rerun"], rows, "Steps the rollouts ran at (dt = auto).")
 
 
 def _json(text) -> dict:
@@ -108,8 +151,13 @@ def _json(text) -> dict:
         return {}
 
 
-def build(ds) -> Report:
-    """The report document of a sweep Dataset (figures drawn, nothing written)."""
+def build(ds, rollouts: list | None = None, sweep_dir: str = "DIR") -> Report:
+    """The report document of a sweep Dataset (figures drawn, nothing written).
+
+    ``rollouts``: what the CLI re-ran of :func:`jaxmm.report.maps.representative_runs` (dicts with ``name``,
+    ``png`` (bytes of its error figure), ``path`` (relative to the report directory) and ``summary`` (one
+    line)); None: the picks are listed with the commands that re-run them. ``sweep_dir``: the directory
+    the commands name."""
     system = str(ds.attrs.get("system", ""))
     grid = M.grid_dims(ds)
     if grid:
@@ -141,17 +189,22 @@ def build(ds) -> Report:
         ["outcome", "rollouts", "fraction"],
         [[r["name"], str(r["count"]), M.fmt(r["fraction"])] for r in rows] + [["total", str(n_all), M.fmt(1.0)]],
         "Fraction of rollouts per outcome class.")))  # fmt: skip
+    text, table = _step_summary(ds)
+    blocks.append(Block("p", text))
+    if table is not None:
+        blocks.append(Block("table", table))
 
-    # Region of attraction
-    blocks.append(Block("h2", "Region of attraction"))
-    ic = [d for d in grid if M.is_initial(d)]
-    scen = [d for d in grid if M.is_scenario(d)]
+    # Region of attraction (a heading only where there is something under it)
+    ic = [d for d in grid if M.is_initial(M.key_of(ds, d))]
+    scen = [d for d in grid if M.is_scenario(M.key_of(ds, d))]
+    if len(ic) >= 2 or (ic and scen) or has_mc:
+        blocks.append(Block("h2", "Region of attraction"))
     if len(ic) >= 2:
         add_fig(M.roa_grid_map(ds, ic[0], ic[1]))
     elif ic and scen:  # the ROA against a path's curvature, a limit, a noise level
         add_fig(M.roa_grid_map(ds, ic[0], scen[0]))
     else:
-        found = f" (found {', '.join(ic)})" if ic else ""
+        found = f" (found {', '.join(M.key_of(ds, d) for d in ic)})" if ic else ""
         skipped.append(f"ROA grid map: needs two initial-condition grid axes (x0.*, init.*), or one and a path, limit "
                        f"or noise axis{found}")  # fmt: skip
     if has_mc:
@@ -183,14 +236,15 @@ def build(ds) -> Report:
     # Convergence-rate map
     blocks.append(Block("h2", "Convergence rate"))
     n_before = len(figures)
-    gains = [d for d in grid if M.is_gain(d)]
-    if len(gains) >= 2:
-        add_fig(M.rate_map(ds, gains[0], gains[1], k_max, baselines))
-    elif len(grid) >= 2:
-        add_fig(M.rate_map(ds, grid[0], grid[1], k_max, baselines))
-        skipped.append(f"rate map over two gain axes: the sweep has {len(gains)} gain axes; "
-                       f"the rate map is drawn over {grid[0]} x {grid[1]} instead")  # fmt: skip
-    else:
+    gains = [d for d in grid if M.is_gain(M.key_of(ds, d))]
+    pair = (gains[0], gains[1]) if len(gains) >= 2 else (grid[0], grid[1]) if len(grid) >= 2 else None
+    if pair is not None:  # the platform and the arm apart: the slower one's rate alone hides the other's
+        for sub in M.SUBSYSTEM_NAMES:
+            add_fig(M.rate_map(ds, *pair, k_max, baselines, subsystem=sub))
+    if pair is not None and len(gains) < 2:
+        skipped.append(f"rate map over two gain axes: the sweep has {len(gains)} gain axes; the rate maps are "
+                       f"drawn over {M.key_of(ds, grid[0])} x {M.key_of(ds, grid[1])} instead")  # fmt: skip
+    elif pair is None:
         skipped.append(f"rate heatmap: needs two grid axes (the sweep has {len(grid)})")
     if grid:
         for d in grid[:MAX_LINE_PLOTS]:
@@ -244,12 +298,15 @@ def build(ds) -> Report:
         if b["index"] is None:
             trows.append([b["metric"], "none converged"] + [""] * (len(ckeys) + 3))
             continue
+        torque = "n/a" if kinematic else M.fmt(b["values"]["torque"])  # kinematic mode computes no torques
         trows.append([b["metric"], f"{M.fmt(b['value'])} {b['unit']}"] + [M.fmt(b["coords"][k]) for k in ckeys]
-                     + [M.fmt(b["values"][k]) for k in ("rate", "settling", "torque")])  # fmt: skip
+                     + [M.fmt(b["values"][k]) for k in ("rate", "settling")] + [torque])  # fmt: skip
     blocks.append(Block("table", Table(header, trows,
                                        f"Best converged unit (one unit: a {unit_text}) per metric; the rate is the "
                                        "slower subsystem's, the settling time the later one's, the peak input the "
                                        "largest over the inputs.")))  # fmt: skip
+
+    _representative(ds, blocks, add_fig, rollouts, sweep_dir)
 
     blocks.append(Block("h2", "Lyapunov function along the rollouts"))
     lyap = lyapunov_increases(ds)
@@ -273,7 +330,7 @@ def build(ds) -> Report:
 
 def _limit_table(ds, coords, values, ckeys, unit_text) -> Block:
     """The "best gains under this limit" table (:func:`jaxmm.report.maps.limit_rows`), beside the Pareto front."""
-    rows, key = M.limit_rows(coords, values)
+    rows, key = M.limit_rows(coords, values, ds)
     if not rows:
         return Block("p", "No converged run with a finite rate and peak input: no best gains under a limit.")
     shown = [k for k in ckeys if k != key]
@@ -293,9 +350,9 @@ def _limit_table(ds, coords, values, ckeys, unit_text) -> Block:
             cells.append(M.fmt(values["saturation"][i]))
         trows.append(head + cells + [str(r["n"])])
     if key:
-        cap = (f"For each value of the actuator-limit axis {key}: the converged {unit_text} with the highest rate "
-               "among those simulated under that limit (the plant received the controller's torques clipped to it; the "
-               "controller did not know). 'inf' is the unlimited run.")  # fmt: skip
+        cap = (f"For each value of the actuator-limit axis {M.key_of(ds, key)}: the converged {unit_text} with the "
+               "highest rate among those simulated under that limit (the plant received the controller's torques "
+               "clipped to it; the controller did not know). 'inf' is the unlimited run.")  # fmt: skip
     else:
         cap = (f"For round torque limits T: the converged {unit_text} with the highest rate among those whose peak "
                "input stayed at or below T, which would run unchanged on actuators limited to T (the Pareto front "
@@ -304,6 +361,39 @@ def _limit_table(ds, coords, values, ckeys, unit_text) -> Block:
 
 
 MAX_LYAPUNOV_ROWS = 25
+
+
+def inspect_command(sweep_dir: str, at: dict) -> str:
+    """The command that re-runs one rollout of the sweep in ``sweep_dir`` (``at``: {key: value})."""
+    # 6 digits name a grid value unambiguously (inspect takes the nearest) and read better than repr's 17
+    args = " ".join(f"--at {k}={v:.6g}" if isinstance(v, float) else f"--at {k}={v}" for k, v in at.items())
+    return f"jaxmm inspect {sweep_dir} {args} --out OUT"
+
+
+def _representative(ds, blocks, add_fig, rollouts, sweep_dir):
+    """The "Representative rollouts" section: the rollouts the CLI re-ran (their error figures), or the picks
+    and the commands that re-run them."""
+    picks = M.representative_runs(ds)
+    if not picks:
+        return
+    blocks.append(Block("h2", "Representative rollouts"))
+    done = {r["name"]: r for r in (rollouts or [])}
+    text = ("A few rollouts re-run one by one from the sweep's coordinates (the best, the worst, one on each side "
+            "of an empirical boundary). ")  # fmt: skip
+    text += ("Each was re-run from the sweep file (its trajectory.npz and run.json are in the directory named "
+             "under it) and its error figure is shown; the command under it re-runs it with every figure "
+             "`jaxmm simulate` draws."
+             if done else "They were not re-run for this report; the command under each does it.")  # fmt: skip
+    blocks.append(Block("p", text))
+    for p in picks:
+        cmd = inspect_command(sweep_dir, p["at"])
+        r = done.get(p["name"])
+        if r is not None:
+            why = p["why"][:1].upper() + p["why"][1:]
+            cap = f"{why}. Re-run: {r.get('summary', '')}. Command: {cmd}. All its files: {r['dir']}/."
+            add_fig(M.FigureItem(r["path"], f"Rollout: {p['title']}", None, cap, png=r["png"]))
+        else:
+            blocks.append(Block("p", f"{p['title']}: {p['why']}. Re-run it with: {cmd}"))
 
 
 def _condition_words(ds, bits: int) -> list[str]:
@@ -361,7 +451,9 @@ def _md_cell(text) -> str:
 
 
 def _md_text(text) -> str:
-    return str(text).replace("<", "&lt;").replace(">", "&gt;")
+    """Plain text in Markdown: only a "<" that could open an HTML tag is escaped (a "K2 > Kmax^2/2" stays as
+    written, rather than the "&gt;" a reader of the raw file would see)."""
+    return re.sub(r"<(?=[A-Za-z/!?])", "&lt;", str(text))
 
 
 def _fence(text: str) -> str:
@@ -406,6 +498,8 @@ def to_markdown(rep: Report) -> str:
         elif b.kind == "pre":
             f = _fence(b.content)
             out += [f + "toml", b.content.rstrip("\n"), f, ""]
+        elif b.kind == "list":
+            out += [f"- {_md_text(item)}" for item in b.content] + [""]
     out += ["---", "", "**Provenance.** " + "; ".join(f"{k}: {_md_text(v)}" for k, v in rep.footer), ""]
     return "\n".join(out)
 
@@ -457,24 +551,30 @@ def to_html(rep: Report, png: dict) -> str:
                 out.append(f'<p class="caption">{e(t.caption)}</p>')
         elif b.kind == "pre":
             out.append(f"<pre><code>{e(b.content)}</code></pre>")
+        elif b.kind == "list":
+            out += ["<ul>"] + [f"<li>{e(str(item))}</li>" for item in b.content] + ["</ul>"]
     out += ["<footer>", "<h2>Provenance</h2>", "<table>", "<tbody>"]
     out += [f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in rep.footer]
     out += ["</tbody>", "</table>", "</footer>", "</body>", "</html>", ""]
     return "\n".join(out)
 
 
-def render_report(ds, out_dir) -> dict:
+def render_report(ds, out_dir, rollouts: list | None = None) -> dict:
     """Write the report of a sweep's results (the Dataset of :func:`jaxmm.studies.sweep.store.open_results`)
-    into ``out_dir/report/``.
+    into ``out_dir/report/``; ``rollouts``: see :func:`build` (their figures are already on disk).
 
     Returns ``dict(report_dir, html, markdown, figures=[dict(name, title, path)], skipped=[str])``.
     """
     rep_dir = Path(out_dir) / REPORT_DIR
     rep_dir.mkdir(parents=True, exist_ok=True)
-    rep = build(ds)
+    rep = build(ds, rollouts, str(out_dir))
     png = {}
     figures = []
     for item in rep.figures:
+        if item.fig is None:  # a rollout's figure, written by whoever re-ran it
+            png[item.name] = item.png
+            figures.append(dict(name=item.name, title=item.title, path=str(rep_dir / item.name)))
+            continue
         data = _png_bytes(item.fig)
         png[item.name] = data
         path = write_atomic(rep_dir / item.name, lambda f, data=data: f.write(data))
@@ -484,4 +584,4 @@ def render_report(ds, out_dir) -> dict:
     return dict(report_dir=str(rep_dir), html=str(page), markdown=str(md), figures=figures, skipped=list(rep.skipped))
 
 
-__all__ = ["render_report", "build", "to_markdown", "to_html", "figure_anchor"]
+__all__ = ["render_report", "build", "to_markdown", "to_html", "figure_anchor", "inspect_command"]

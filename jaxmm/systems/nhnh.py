@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from .._pytree import array, frozen
 from ..controllers import frenet_arm_control, samson
+from ..linalg import det
 from ..models.mobile_manipulator import PendulumMobileManipulator, PendulumParams
 from ..paths import PLANAR_KINDS, Circle, Line, frenet
 from .base import System, conditioning, platform_rate
@@ -82,6 +83,7 @@ class _NHNH(System):
         info = dict(
             # a start requested outside the Frenet chart (task.start_margin <= 0) is flagged from step 0
             margin_platform=jnp.minimum(fr.margin, task.start_margin), margin_arm=fa.margin, rcond=rcond, kl_norm=norm,
+            det=det(K_l),
             errors=jnp.stack([jnp.hypot(fr.l, fr.theta), jnp.sqrt(xi_m @ xi_m)]),
             V_kin=0.5 * g.k2 * fr.l**2 + 0.5 * fr.theta**2 + 0.5 * xi_m @ xi_m,  # (39) less 1/2 E^T Q* E
             kin_rate=jnp.maximum(platform_rate(g), conditioning(g.Lambda)[1]),  # ideal arm: xi_m dot = -Lambda xi_m

@@ -9,10 +9,11 @@ Format (every key optional unless marked)::
     mode = "dynamic"           # or "kinematic"
     scenario = "paper"
     t_final = 20.0             # seconds
-    dt = 1e-3                  # largest RK4 step, or "auto": per rollout from its stiffness (below)
+    dt = "auto"                # "auto" (the default): per rollout from its stiffness (below), or a fixed
+                               # largest RK4 step in seconds (recorded; for a deliberate fixed step)
     dt_max = 1e-2              # with dt = "auto": the largest step; classes are dt_max / 2^k
     dt_safety = 0.7            # with dt = "auto": aim at |lambda dt| <= dt_safety * 2.78
-    chunk_size = 256           # rollouts per compiled batch
+    chunk_size = 256           # rollouts per compiled batch (clipped, with a note, to the number of runs)
     coriolis = "christoffel"   # or "alternative"
     correction = true          # the dynamic controller adds C_K
     dtype = "float64"          # or "float32"
@@ -55,32 +56,47 @@ Format (every key optional unless marked)::
 
 The runs are the C-order product of the grid axes (in file order) and, last,
 the Monte-Carlo samples. Every problem raises InputError naming the file and
-the key. A path's kind and direction are fixed for the whole sweep (they are
-part of the compiled configuration); its numbers, the actuator limits and the
-noise levels and seed may be swept like any other value. ``noise.seed`` is
-each rollout's own: fixed in ``[set]``, every run sees the same noise sequence
-(common random numbers); on an axis (``values = [0, 1, 2, 3]``) each value is
-one realisation.
+the key; an axis (or box) over a physical parameter that must be positive
+(a mass, inertia, length, the wheel radius or half track) is refused if any of
+its values is not. Axis values are materialised on first use
+(:attr:`Axis.values`), so a huge axis is refused by the size checks
+(:mod:`jaxmm.studies.sweep.budget`) before it costs memory. A path's kind and
+direction are fixed for the whole sweep (they are part of the compiled
+configuration); its numbers, the actuator limits and the noise levels and seed
+may be swept like any other value. ``noise.seed`` is each rollout's own: fixed
+in ``[set]``, every run sees the same noise sequence (common random numbers);
+on an axis (``values = [0, 1, 2, 3]``) each value is one realisation.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 import tomllib
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from ...errors import InputError
 from ...fields import RHS_CHOICES
 from ...keys import parse_key
 from ...models.lagrange import CORIOLIS_FACTORIZATIONS
-from ...scenarios import SCENARIOS, Scenario, apply_overrides, get_value, path_kinds, scenario, set_path
-from ...simulate import stack
+from ...scenarios import (
+    SCENARIOS,
+    Scenario,
+    apply_overrides,
+    batch_overrides,
+    get_value,
+    path_kinds,
+    scenario,
+    set_path,
+    task_keys,
+)
 from ...summaries import SummaryConfig
 from ...systems import MODES, SYSTEMS, get_system
+from ...systems.base import SEED_LIMIT
 
 TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo", "path"}
 SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
@@ -92,12 +108,35 @@ SAMPLE_DIM = "sample"
 
 @dataclasses.dataclass(frozen=True)
 class Axis:
-    """One grid axis: ``values`` are the coordinates (factors when ``relative``)."""
+    """One grid axis: ``values`` are the coordinates (factors when ``relative``).
+
+    ``source`` is what the file gave: (lo, hi, n) for ``lin``/``log``, the list for ``values``; the values are
+    computed from it on first use (``size`` and ``bounds`` need no array).
+    """
 
     key: str
-    values: np.ndarray
+    source: tuple
     scale: str  # "lin", "log" or "list"
     relative: bool = False
+
+    @property
+    def size(self) -> int:
+        return int(self.source[2]) if self.scale in ("lin", "log") else len(self.source)
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """(smallest, largest) value (factors when relative)."""
+        vals = self.source[:2] if self.scale in ("lin", "log") and self.size > 1 else (
+            self.source[:1] if self.scale in ("lin", "log") else self.source)  # fmt: skip
+        return float(min(vals)), float(max(vals))
+
+    @functools.cached_property
+    def values(self) -> np.ndarray:
+        if self.scale == "lin":
+            return np.linspace(*self.source[:2], self.source[2])
+        if self.scale == "log":
+            return np.geomspace(*self.source[:2], self.source[2])
+        return np.array(self.source, dtype=float)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +162,7 @@ class SweepSpec:
     mode: str = "dynamic"
     scenario: str = "paper"
     t_final: float = 20.0
-    dt: float | str = 1e-3  # seconds, or "auto"
+    dt: float | str = "auto"  # "auto", or a fixed largest step in seconds
     dt_max: float = 1e-2
     dt_safety: float = 0.7
     chunk_size: int = 256
@@ -141,6 +180,7 @@ class SweepSpec:
     description: str = ""
     text: str = ""
     path: str | None = None
+    notes: tuple = ()  # what validation adjusted and the user should hear (a clipped chunk_size)
 
     # --- layout of the runs ------------------------------------------------------
     @property
@@ -149,7 +189,7 @@ class SweepSpec:
 
     @property
     def shape(self) -> tuple[int, ...]:
-        return tuple(len(a.values) for a in self.axes) + ((self.montecarlo.samples,) if self.montecarlo else ())
+        return tuple(a.size for a in self.axes) + ((self.montecarlo.samples,) if self.montecarlo else ())
 
     @property
     def n_runs(self) -> int:
@@ -187,11 +227,7 @@ class SweepSpec:
     def task_varies(self) -> bool:
         """Whether runs differ in their task (a path number, the noise, a start requested in Frenet coordinates or
         a pose replacing it): then every run carries its own, batched."""
-        for key in self.swept_keys:
-            k = parse_key(key)
-            if k.group in ("path", "noise", "init") or (k.group == "x0" and k.name in ("x", "y", "theta")):
-                return True
-        return False
+        return task_keys(self.swept_keys)
 
     def _baseline_value(self, base: Scenario, key: str) -> float:
         """The baseline value a relative axis's factors multiply (InputError naming the axis otherwise)."""
@@ -219,15 +255,54 @@ class SweepSpec:
                 out[k] = float(vals[pos[-1]])
         return out
 
+    def columns(self, indices, _cache=None) -> dict[str, np.ndarray]:
+        """{key: (len(indices),) absolute values} of the runs ``indices``: :meth:`overrides`, run by run, as arrays."""
+        base, samples = _cache if _cache else (self.baseline(), self.samples())
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        pos = np.unravel_index(idx, self.shape)
+        out = {}
+        for a, p in zip(self.axes, pos, strict=False):
+            v = np.asarray(a.values, dtype=float)[p]
+            out[a.key] = v * self._baseline_value(base, a.key) if a.relative else v
+        if self.montecarlo:
+            for k, vals in samples.items():
+                out[k] = np.asarray(vals, dtype=float)[pos[-1]]
+        return out
+
     def batch(self, indices) -> dict:
-        """Batched (stacked) Simulator.run arguments for the runs ``indices``."""
-        base, samples = self.baseline(), self.samples()
-        scs = [apply_overrides(base, self.system, self.overrides(int(i), (base, samples))) for i in indices]
-        return dict(
-            x0=jnp.stack([s.x0 for s in scs]), gains=stack([s.gains for s in scs]),
-            plant=stack([s.plant for s in scs]), nominal=stack([s.nominal for s in scs]),
-            task=stack([s.task for s in scs]) if self.task_varies else base.task,
-        )  # fmt: skip
+        """Batched Simulator.run arguments for the runs ``indices`` (the baseline with each run's overrides)."""
+        base = self.baseline()
+        return batch_overrides(base, self.system, self.columns(indices, (base, self.samples())))
+
+    def condition_violations(self, limit: int = 1024) -> dict[str, int] | None:
+        """The sufficient gain conditions (:mod:`jaxmm.systems.theory`) the sweep's gains violate, before any run:
+        condition text -> number of rollouts violating it (only the violated ones).
+
+        Counted over the grid of the gain axes (the other axes multiply the count); a gain swept by the
+        Monte-Carlo box counts a grid point as violating if a corner of the box does (an upper bound). K2 >
+        Kmax^2/2 needs each rollout's own Kmax, known only after it ran (the store's ``conditions_violated``),
+        so it is not judged here. None when the gain grid has more than ``limit`` points (not enumerated).
+        """
+        from ...systems.theory import violated
+
+        base = self.baseline()
+        axes = [a for a in self.axes if parse_key(a.key).group == "gains"]
+        box = {k: v for k, v in (self.montecarlo.box.items() if self.montecarlo else ()) if k.startswith("gains.")}
+        n_grid = math.prod(a.size for a in axes)
+        if n_grid * 2 ** len(box) > limit:
+            return None
+        scales = [self._baseline_value(base, a.key) if a.relative else 1.0 for a in axes]
+        corners = [dict(zip(box, c, strict=True)) for c in itertools.product(*box.values())]
+        counts: dict[str, int] = {}
+        for point in itertools.product(*(a.values for a in axes)):
+            grid = {a.key: float(v) * f for a, v, f in zip(axes, point, scales, strict=True)}
+            texts = set()
+            for corner in corners:
+                gains = apply_overrides(base, self.system, {**grid, **corner}).gains
+                texts.update(violated(self.system, self.mode, gains))
+            for t in texts:
+                counts[t] = counts.get(t, 0) + self.n_runs // n_grid
+        return counts
 
     def _where(self) -> str:
         return f"{self.path}: " if self.path else ""
@@ -284,7 +359,7 @@ def _axis(where, i, tbl) -> Axis:
             limit = False  # an unknown key: named in the message of _validate_keys
         # a torque limit may be +inf: no limit (the unlimited runs beside the limited ones)
         ok = lambda v: limit and isinstance(v, float) and v == math.inf  # noqa: E731
-        vals = np.array([v if ok(v) else _number(where, f"{name} values", v) for v in spec], dtype=float)
+        source = tuple(v if ok(v) else float(_number(where, f"{name} values", v)) for v in spec)
         scale = "list"
     else:
         if not isinstance(spec, list) or len(spec) != 3:
@@ -296,17 +371,13 @@ def _axis(where, i, tbl) -> Axis:
             _err(where, f"{name}: empty range, {kind} asks for {n} values")
         if n > 1 and lo == hi:
             _err(where, f"{name}: empty range, lo == hi == {lo} with {n} values")
-        if kind == "log":
-            if lo <= 0 or hi <= 0:
-                _err(where, f"{name}: log range needs positive bounds, got [{lo}, {hi}]")
-            vals = np.geomspace(lo, hi, n)
-        else:
-            vals = np.linspace(lo, hi, n)
-        scale = kind
+        if kind == "log" and (lo <= 0 or hi <= 0):
+            _err(where, f"{name}: log range needs positive bounds, got [{lo}, {hi}]")
+        source, scale = (float(lo), float(hi), int(n)), kind
     rel = tbl.get("relative", False)
     if not isinstance(rel, bool):
         _err(where, f"{name}: relative must be true or false, got {rel!r}")
-    return Axis(key=key, values=vals, scale=scale, relative=rel)
+    return Axis(key=key, source=source, scale=scale, relative=rel)
 
 
 def parse_spec(text: str, path: str | None = None) -> SweepSpec:
@@ -422,13 +493,21 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
     if not keys:
         _err(where, "nothing to sweep: give at least one [[axis]] or a [montecarlo] box")
 
+    n_runs = math.prod(a.size for a in axes) * (kw["montecarlo"].samples if mc is not None else 1)
+    chunk = kw.get("chunk_size", SweepSpec.chunk_size)
+    if chunk > n_runs:  # a chunk is padded to chunk_size: larger than the sweep would only compute padding
+        kw["chunk_size"] = n_runs
+        kw["notes"] = (f"[sweep] chunk_size = {chunk} is more than the sweep's {n_runs} rollouts: clipped to "
+                       f"{n_runs} (one chunk)",)  # fmt: skip
     spec = SweepSpec(description=str(doc.get("description", "")), text=text, path=path, **kw)
     _validate_keys(spec, where)
     return spec
 
 
 def _validate_keys(spec: SweepSpec, where: str):
-    """Every key must exist for the system: try it on the baseline (no compute)."""
+    """Every key must exist for the system, and every value it takes must be allowed (a positive mass, ...):
+    try the smallest and the largest value of each axis and box on the baseline (no compute, no array of
+    values: the checked constraints are bounds, so the extremes decide)."""
     system = get_system(spec.system)
     sc = scenario(system, spec.scenario)
     for part, table in spec.paths.items():
@@ -442,19 +521,32 @@ def _validate_keys(spec: SweepSpec, where: str):
         _err(where, f"[set] {exc}")
     for a in spec.axes:
         try:
-            factor = spec._baseline_value(base, a.key) if a.relative else 1.0
-            # every value: a path number, limit or noise level is checked on its own (a radius must be positive)
-            for v in a.values:
-                apply_overrides(base, system, {a.key: float(v) * factor})
+            scale = spec._baseline_value(base, a.key) if a.relative else 1.0
+            # the bounds decide the checked constraints (a positive radius, mass or limit); a list's every value
+            # and a seed axis's (whole numbers, not a bound) are checked one by one
+            for v in _values_to_check(a):
+                apply_overrides(base, system, {a.key: v * scale})
         except InputError as exc:
             _err(where, f"[[axis]] {a.key!r}: {exc}")
     if spec.montecarlo:
-        for k, (lo, hi) in spec.montecarlo.box.items():
+        for k, bounds in spec.montecarlo.box.items():
             try:
-                apply_overrides(base, system, {k: lo})
-                apply_overrides(base, system, {k: hi})
+                for v in bounds:
+                    apply_overrides(base, system, {k: v})
             except InputError as exc:
                 _err(where, f"[montecarlo.box] {k!r}: {exc}")
+
+
+def _values_to_check(a: Axis):
+    """The values of axis ``a`` that :func:`_validate_keys` tries: its bounds, every value of a list, and every
+    value of a noise seed axis (at most SEED_LIMIT: more could not all be distinct whole seeds)."""
+    if a.scale == "list":
+        return [float(v) for v in a.source]
+    if parse_key(a.key).group == "noise" and parse_key(a.key).name == "seed":
+        if a.size > SEED_LIMIT:
+            raise InputError(f"{a.size} seeds: at most 2^24 distinct whole numbers 0 <= seed < 2^24")
+        return [float(v) for v in a.values]
+    return list(a.bounds)
 
 
 def load_spec(path) -> SweepSpec:
