@@ -25,6 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .. import linalg
 from .._pytree import array, frozen
 from ..choices import MODES
 from ..controllers import computed_torque
@@ -136,8 +137,8 @@ def velocity_error_rate(Qs, A, iterations=12):
     estimate. The iterate's direction, hence the result, is that of the
     normalised power iteration; only rounding differs.
     """
-    L = jnp.linalg.cholesky(Qs)
-    tri = jax.scipy.linalg.solve_triangular
+    L = linalg.cholesky(Qs)  # jaxmm.linalg, not LAPACK: see there (a hang at large batches on XLA:CPU)
+    tri = linalg.solve_triangular
     M = tri(L, tri(L, A.T, lower=True).T, lower=True)
     MtM = M.T @ M
     tiny = jnp.finfo(M.dtype).tiny
@@ -265,7 +266,7 @@ class System:
             free = red_p.Bs @ tau_c - red_p.Cs @ zeta - red_p.Ds
             if getattr(plant, "tau_max", None) is None:  # no limits (static: the pytree's structure)
                 tau, saturated = tau_c, jnp.zeros_like(tau_c)
-                zeta_dot = jnp.linalg.solve(red_p.Qs, free)
+                zeta_dot = linalg.solve(red_p.Qs, free)
             else:
                 # The actuators deliver at most tau_max (the controller does not know); min(max(.)): primitives
                 # the generated form has rules for; +inf leaves an input's tau_c exactly.
@@ -276,7 +277,7 @@ class System:
                 # tau_max = inf, bit for bit); saturated, B* tau itself (B* tau_c + B* (tau - tau_c) would cancel
                 # large terms).
                 held = red_p.Bs @ tau - red_p.Cs @ zeta - red_p.Ds
-                zeta_dot = jnp.linalg.solve(red_p.Qs, jnp.where(jnp.max(saturated) > 0, held, free))
+                zeta_dot = linalg.solve(red_p.Qs, jnp.where(jnp.max(saturated) > 0, held, free))
             xdot = jnp.concatenate([red_p.G @ zeta, zeta_dot, cdot])
             E = zeta - zr
             lyapunov = lyapunov + 0.5 * E @ red_c.Qs @ E
@@ -294,7 +295,7 @@ class System:
         """
         q, zeta, c = self.split(x)
         red = self.reduced(q, zeta, plant, coriolis)
-        zeta_dot = jnp.linalg.solve(red.Qs, red.Bs @ tau - red.Cs @ zeta - red.Ds)
+        zeta_dot = linalg.solve(red.Qs, red.Bs @ tau - red.Cs @ zeta - red.Ds)
         return jnp.concatenate([red.G @ zeta, zeta_dot, jnp.zeros_like(c)])
 
     def initial_state(self, x0, gains, nominal, task, mode):
