@@ -75,7 +75,7 @@ def field_step(field: VectorField, x, dt, args):
 
 
 def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_tol=1e-6, frenet_tol=0.0,
-            summary: SummaryConfig | None = None):  # fmt: skip
+            summary: SummaryConfig | None = None, perturb: Callable | None = None):  # fmt: skip
     """Integrate ``field`` from ``x0`` for ``n_save * save_every`` RK4 steps of size ``dt``.
 
     Returns ``(xs, taus, diag)``: states (n_save + 1, n_x) and torques
@@ -85,20 +85,33 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
     item follows: the metrics dict of :func:`jaxmm.summaries.finalize`. Only the
     decimated trajectory is kept: memory does not grow with ``save_every``. A field with a multi-step kernel
     for these summary settings (``field.steps``) runs each save interval in one call.
+
+    ``perturb(args, step) -> args``, if given, gives the arguments the field sees during RK4 step ``step``
+    (an int32 index; ``n_save * save_every`` for the end state), the same for its four stages: how a
+    measurement error sampled per step reaches the right-hand side as an explicit input, keeping each step
+    an ordinary deterministic RK4 step. It must be a function of (args, step) alone (a counter-based draw),
+    so that a rollout does not depend on how it is batched. A rollout with ``perturb`` is integrated step by
+    step here, never by the multi-step kernel: a kernel that runs many steps per call cannot take a new
+    input each step (its draws would have to be generated inside it).
     """
     cfg = summary or SummaryConfig()
     n_steps = n_save * save_every
     tau_shape = jax.eval_shape(field, x0, args)[1].tau
     t_tail = cfg.tail_start * n_steps * dt
-    fused = field.steps is not None and field.steps_config == (cfg, singular_tol, frenet_tol)
+    # A perturbation is a new input every step, which the multi-step kernel (many steps per call on fixed
+    # arguments) cannot take: such a rollout runs step by step (`block`).
+    fused = perturb is None and field.steps is not None and field.steps_config == (cfg, singular_tol, frenet_tol)
 
     def upd(acc, k, x, info):
         return _summ.update(acc, k, x, info, dt=dt, t_tail=t_tail, cfg=cfg, singular_tol=singular_tol,
                             frenet_tol=frenet_tol)  # fmt: skip
 
+    def args_at(k):
+        return args if perturb is None else perturb(args, k)
+
     def step(carry, _):
         x, acc, k, tau_saved, first = carry
-        x_new, info = field_step(field, x, dt, args)
+        x_new, info = field_step(field, x, dt, args_at(k))
         # The saved torque is the one applied at the block's first state (RK4 stage 1);
         # selecting it here keeps a single RK4 copy in the compiled loop body.
         tau_saved = jnp.where(first, info.tau, tau_saved)
@@ -128,7 +141,7 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
         xs, taus = xs.reshape(-1, xs.shape[-1])[:n_save], taus.reshape(-1, taus.shape[-1])[:n_save]
     else:
         (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)
-    _, infoT = field(xT, args)
+    _, infoT = field(xT, args_at(k))
     acc = upd(acc, k, xT, infoT)
     xs, taus = jnp.concatenate([xs, xT[None]]), jnp.concatenate([taus, infoT.tau[None]])
     if summary is None:

@@ -158,7 +158,7 @@ def test_det_sign_change_between_steps_raises_singular_without_small_rcond():
     base = jaxmm.systems.base.StepInfo(tau=jnp.zeros(4), zeta_r=jnp.zeros(4), margin_platform=jnp.array(1.0),
                                        margin_arm=jnp.array(1.0), rcond=jnp.array(0.5), kl_norm=jnp.array(1.0),
                                        det=jnp.array(0.3), errors=jnp.zeros(2), lyapunov=jnp.array(0.0),
-                                       stiffness=jnp.array(1.0))  # fmt: skip
+                                       stiffness=jnp.array(1.0), saturated=jnp.zeros(4))  # fmt: skip
     d = diag_init(4, jnp.float64)
     kw = dict(singular_tol=1e-6, frenet_tol=0.0)
     d = diag_update(d, 0, jnp.zeros(11), base, **kw)

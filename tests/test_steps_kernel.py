@@ -88,3 +88,42 @@ def test_kernel_derivative_is_the_per_step_paths():
     v2, t2 = jax.jvp(lambda k: end_error(plain, k), (1.0,), (1.0,))
     assert _rel(v1, v2) < 1e-12 and _rel(t1, t2) < 1e-10 and abs(float(t2)) > 1e-6
     assert S.n_x == args["x0"].shape[-1]
+
+
+def test_kernel_equals_the_per_step_path_under_a_binding_torque_limit():
+    """Actuator limits that bind: the clip in the right-hand side and the saturated evaluations' count folded into
+    the kernel's summaries (saturation_fraction; tail_rms_error beside it) are the per-step path's, and the limits
+    did bind (the comparison could not miss them): some but not all evaluations at the limit."""
+    S = jaxmm.NHNH
+    plant = dataclasses.replace(S.Params(), tau_max=jnp.array([0.5, 0.5, jnp.inf, 0.05]))
+    x0 = np.asarray(S.paper_state()) + np.random.default_rng(4).normal(0.0, 0.05, (3, S.n_x))
+    res = _compare(dict(t_final=0.2, dt=1e-3, save_dt=2e-3), dict(x0=x0, plant=plant), "nhnh")
+    frac = np.asarray(res.summary["saturation_fraction"])
+    assert frac.shape == (3, 4) and np.all(frac[:, 2] == 0)  # tau_1 unlimited: never at a limit
+    assert np.all(frac[:, [0, 1, 3]] > 0) and np.any(frac < 1)
+    assert np.all(np.abs(res.tau[..., [0, 1]]) <= 0.5) and np.all(np.abs(res.tau[..., 3]) <= 0.05)
+
+
+def test_a_perturbed_rollout_runs_step_by_step():
+    """rollout's ``perturb`` (measurement noise: a new input each RK4 step) never reaches the multi-step kernel,
+    which runs many steps on one set of arguments: such a rollout takes the per-step path, bit for bit."""
+    sim = jaxmm.Simulator("nhnh", t_final=0.05, dt=1e-3, mode="kinematic", settings=SETTINGS)
+    args, axes, _ = sim.prepare()
+    field = sim.field(args, axes)
+    assert field.steps is not None
+
+    def refuse(*a, **k):
+        raise AssertionError("the multi-step kernel was called for a perturbed rollout")
+
+    guarded = VectorField(fn=field.fn, rate=field.rate, step=field.step, kind=field.kind, steps=refuse,
+                          steps_config=field.steps_config)  # fmt: skip
+    plain = VectorField(fn=field.fn, rate=field.rate, step=field.step, kind=field.kind)
+    cfg, singular_tol, frenet_tol = field.steps_config
+    a = (args["gains"], args["plant"], args["nominal"], args["task"])
+    kw = dict(dt=jnp.asarray(1e-3), n_save=5, save_every=10, summary=cfg, singular_tol=singular_tol,
+              frenet_tol=frenet_tol)  # fmt: skip
+    x0 = jnp.asarray(args["x0"])
+    got = jax.jit(lambda x: jaxmm.rollout(guarded, x, a, perturb=lambda args, k: args, **kw))(x0)
+    want = jax.jit(lambda x: jaxmm.rollout(plain, x, a, **kw))(x0)
+    for u, v in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+        np.testing.assert_array_equal(u, v)

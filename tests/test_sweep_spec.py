@@ -302,17 +302,48 @@ def test_quickstart_end_to_end(tmp_path):
         _axis("gains.Lambda", "values = [1.0, 4.0]")
         + _axis("x0.th1", "values = [0.1, 0.2]")
         + _mc('"init.s" = [-1.0, 1.0]\n"plant.m_p" = [8.0, 12.0]', "samples = 3"),
+        # issue 14: init.* on curved paths (each run's start_margin), path numbers, torque limits, noise
+        '[path.platform]\nkind = "circle"\nradius = 3.0\n'
+        + _axis("path.platform.radius", "values = [2.0, 4.0]")
+        + _axis("init.l", "values = [-2.5, 0.5, 3.5]")
+        + _axis("plant.tau_max.tau_R+tau_L", "values = [inf, 2.0]"),
+        '[path.platform]\nkind = "ellipse"\ndirection = "cw"\n[set]\n"noise.sigma_q" = 1e-3\n'
+        + _axis("path.platform.center_2", "values = [0.0, 1.5]")
+        + _axis("noise.seed", "values = [0, 7]")
+        + _mc('"init.theta_err" = [-1.0, 1.0]\n"init.s" = [-2.0, 2.0]\n"noise.sigma.th3" = [0.0, 1e-2]', "samples = 2"),
+        '[path.arm]\nkind = "sinusoid"\n[set]\n"plant.tau_max" = 5.0\n'
+        + _axis("path.arm.amplitude", "values = [0.01, 0.1]")
+        + _axis("params.tau_max.tau_w", "values = [1.0, inf]")
+        + _axis("x0.theta", "values = [2.0]"),
+        'NHH:[path.arm]\nkind = "circle"\n'
+        + _axis("path.arm.radius", "values = [0.05, 0.2]")
+        + _axis("path.arm.s_max", "values = [0.1, 0.3]")
+        + _axis("plant.tau_max.f_2", "values = [3.0]"),
+        'NHH:[path.arm]\nkind = "circle"\n'  # u, w: built run by run (they must stay orthonormal together)
+        + _axis("path.arm.u_2", "values = [1.0]")
+        + _axis("init.l", "values = [0.1, 0.2]"),
     ],
 )
 def test_batch_equals_one_scenario_per_run(extra):
-    """spec.batch (all runs' arrays at once) gives each run exactly what apply_overrides gives it alone."""
-    spec = parse_spec(SWEEP + extra, "x.toml")
+    """spec.batch (all runs' arrays at once) gives each run exactly what apply_overrides gives it alone, the task
+    too (shared where no key changes it; else every run's own: its path, start_margin and sensor)."""
+    text = NHH_SWEEP + extra.removeprefix("NHH:") if extra.startswith("NHH:") else SWEEP + extra
+    spec = parse_spec(text, "x.toml")
     idx = np.arange(spec.n_runs)[::-1]  # any order
     got = spec.batch(idx)
     base = spec.baseline()
     want = [apply_overrides(base, spec.system, spec.overrides(int(i))) for i in idx]
     np.testing.assert_array_equal(got["x0"], np.stack([np.asarray(w.x0) for w in want]))
     for group in ("gains", "plant", "nominal"):
-        for a, b in zip(jax.tree_util.tree_leaves(got[group]), jax.tree_util.tree_leaves(stack([getattr(w, group)
-                        for w in want])), strict=True):  # fmt: skip
+        a_tree, b_tree = got[group], stack([getattr(w, group) for w in want])
+        assert jax.tree_util.tree_structure(a_tree) == jax.tree_util.tree_structure(b_tree), group
+        for a, b in zip(jax.tree_util.tree_leaves(a_tree), jax.tree_util.tree_leaves(b_tree), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=group)
+    if spec.task_varies:
+        want_task = stack([w.task for w in want])
+    else:
+        assert all(w.task is base.task for w in want)
+        want_task = base.task
+    assert jax.tree_util.tree_structure(got["task"]) == jax.tree_util.tree_structure(want_task)
+    for a, b in zip(jax.tree_util.tree_leaves(got["task"]), jax.tree_util.tree_leaves(want_task), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg="task")

@@ -25,11 +25,25 @@ Format (every key optional unless marked)::
     tol = 1e-3
     tail_start = 0.5
 
+    [path.platform]            # optional: the platform's desired path (default: the scenario's line)
+    kind = "circle"            # line | circle | ellipse | sinusoid (jaxmm.paths.PLANAR_KINDS)
+    center = [0.0, 0.0]        # the kind's numbers (unset ones: its defaults); see README "Paths"
+    radius = 5.0
+    direction = "ccw"          # circle, ellipse: "ccw" (curvature > 0) or "cw"
+    [path.arm]                 # optional: the arm's path; (nh,nh): the same planar kinds, in the X_b Z_b
+    kind = "circle"            # plane; (nh,h): line | circle in space (jaxmm.paths.SPATIAL_KINDS), and
+    radius = 0.2               # s_max, the end of the path
+
     [set]                      # fixed overrides, the CLI's --set keys
     "gains.K1" = 50
+    "plant.tau_max" = 20.0     # actuator limits: one number (every input) or one per input
+    "noise.sigma.th3" = 1e-3   # measurement noise (standard deviation) on one coordinate of q or zeta
+    "noise.seed" = 0
 
     [[axis]]                   # one grid axis per table; axes combine as a full grid
-    key = "gains.K2"           # any --set key: gains.*, x0.*, init.*, plant.*, nominal.*, params.*
+    key = "gains.K2"           # any --set key: gains.*, x0.*, init.*, plant.*, nominal.*, params.*,
+                               # path.PART.PARAM (path.platform.radius, path.platform.center_2), noise.*,
+                               # plant.tau_max.NAME (its values may include inf: no limit)
     log = [1.0, 1000.0, 13]    # exactly one of: lin = [lo, hi, n], log = [lo, hi, n], values = [...]
     relative = false           # true: values multiply the baseline value (mismatch factors)
 
@@ -46,7 +60,12 @@ the key; an axis (or box) over a physical parameter that must be positive
 (a mass, inertia, length, the wheel radius or half track) is refused if any of
 its values is not. Axis values are materialised on first use
 (:attr:`Axis.values`), so a huge axis is refused by the size checks
-(:mod:`jaxmm.studies.sweep.budget`) before it costs memory.
+(:mod:`jaxmm.studies.sweep.budget`) before it costs memory. A path's kind and
+direction are fixed for the whole sweep (they are part of the compiled
+configuration); its numbers, the actuator limits and the noise levels and seed
+may be swept like any other value. ``noise.seed`` is each rollout's own: fixed
+in ``[set]``, every run sees the same noise sequence (common random numbers);
+on an axis (``values = [0, 1, 2, 3]``) each value is one realisation.
 """
 
 from __future__ import annotations
@@ -64,11 +83,22 @@ from ...errors import InputError
 from ...fields import RHS_CHOICES
 from ...keys import parse_key
 from ...models.lagrange import CORIOLIS_FACTORIZATIONS
-from ...scenarios import SCENARIOS, Scenario, apply_overrides, batch_overrides, get_value, scenario
+from ...scenarios import (
+    SCENARIOS,
+    Scenario,
+    apply_overrides,
+    batch_overrides,
+    get_value,
+    path_kinds,
+    scenario,
+    set_path,
+    task_keys,
+)
 from ...summaries import SummaryConfig
 from ...systems import MODES, SYSTEMS, get_system
+from ...systems.base import SEED_LIMIT
 
-TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo"}
+TOP_KEYS = {"description", "sweep", "summary", "set", "axis", "montecarlo", "path"}
 SWEEP_KEYS = {"system", "mode", "scenario", "t_final", "dt", "chunk_size", "coriolis", "correction", "dtype",
               "frenet_tol", "singular_tol", "dt_max", "dt_safety", "rhs"}  # fmt: skip
 AXIS_KEYS = {"key", "lin", "log", "values", "relative"}
@@ -144,6 +174,7 @@ class SweepSpec:
     rhs: str = "generated"
     summary: SummaryConfig = SummaryConfig()
     fixed: dict = dataclasses.field(default_factory=dict)
+    paths: dict = dataclasses.field(default_factory=dict)  # part -> its [path.PART] table
     axes: tuple = ()
     montecarlo: MonteCarlo | None = None
     description: str = ""
@@ -182,18 +213,34 @@ class SweepSpec:
         return out
 
     def baseline(self) -> Scenario:
-        """The scenario with the fixed ``[set]`` overrides applied."""
-        return apply_overrides(scenario(self.system, self.scenario), self.system, self.fixed)
+        """The scenario with the ``[path.*]`` tables and the fixed ``[set]`` overrides applied."""
+        sc = scenario(self.system, self.scenario)
+        for part, table in self.paths.items():
+            sc = set_path(sc, self.system, part, table, where=f"{self._where()}[path.{part}] ")
+        return apply_overrides(sc, self.system, self.fixed)
+
+    @property
+    def swept_keys(self) -> list[str]:
+        return [a.key for a in self.axes] + (list(self.montecarlo.box) if self.montecarlo else [])
+
+    @property
+    def task_varies(self) -> bool:
+        """Whether runs differ in their task (a path number, the noise, a start requested in Frenet coordinates or
+        a pose replacing it): then every run carries its own, batched."""
+        return task_keys(self.swept_keys)
 
     def _baseline_value(self, base: Scenario, key: str) -> float:
         """The baseline value a relative axis's factors multiply (InputError naming the axis otherwise)."""
         try:
             if key.startswith("init."):
                 raise InputError("a Frenet coordinate of the start has no baseline to multiply")
-            return get_value(base, self.system, key)
+            v = get_value(base, self.system, key)
+            if not math.isfinite(v):
+                raise InputError(f"its baseline is {v} (no limit)")
+            return v
         except InputError as exc:
             raise InputError(f"relative = true needs a scalar gain, state or "
-                             f"parameter key ({exc})") from None  # fmt: skip
+                             f"parameter key with a finite baseline ({exc})") from None  # fmt: skip
 
     def overrides(self, index: int, _cache=None) -> dict[str, float]:
         """Absolute override values of run ``index`` (flat, C order over ``dims``)."""
@@ -306,7 +353,13 @@ def _axis(where, i, tbl) -> Axis:
     if kind == "values":
         if not isinstance(spec, list) or not spec:
             _err(where, f"{name}: values must be a non-empty list of numbers, got {spec!r}")
-        source = tuple(float(_number(where, f"{name} values", v)) for v in spec)
+        try:
+            limit = parse_key(key).name == "tau_max"
+        except InputError:
+            limit = False  # an unknown key: named in the message of _validate_keys
+        # a torque limit may be +inf: no limit (the unlimited runs beside the limited ones)
+        ok = lambda v: limit and isinstance(v, float) and v == math.inf  # noqa: E731
+        source = tuple(v if ok(v) else float(_number(where, f"{name} values", v)) for v in spec)
         scale = "list"
     else:
         if not isinstance(spec, list) or len(spec) != 3:
@@ -397,6 +450,16 @@ def parse_spec(text: str, path: str | None = None) -> SweepSpec:
         _err(where, '[set] must be a table of "KEY" = value')
     kw["fixed"] = dict(fixed)
 
+    paths = doc.get("path", {})
+    if not isinstance(paths, dict) or not all(isinstance(t, dict) for t in paths.values()):
+        _err(where, '[path.PART] must be tables, e.g. [path.platform] with kind = "circle"')
+    for part in paths:
+        try:
+            path_kinds(get_system(kw["system"]), part)
+        except InputError as exc:
+            _err(where, f"[path.{part}]: {exc}")
+    kw["paths"] = {part: dict(t) for part, t in paths.items()}
+
     axes_raw = doc.get("axis", [])
     if not isinstance(axes_raw, list):
         _err(where, "axes are [[axis]] tables (an array of tables)")
@@ -446,14 +509,22 @@ def _validate_keys(spec: SweepSpec, where: str):
     try the smallest and the largest value of each axis and box on the baseline (no compute, no array of
     values: the checked constraints are bounds, so the extremes decide)."""
     system = get_system(spec.system)
+    sc = scenario(system, spec.scenario)
+    for part, table in spec.paths.items():
+        try:
+            sc = set_path(sc, system, part, table, where=f"[path.{part}] ")
+        except InputError as exc:
+            _err(where, str(exc))
     try:
-        base = apply_overrides(scenario(system, spec.scenario), system, spec.fixed)
+        base = apply_overrides(sc, system, spec.fixed)
     except InputError as exc:
         _err(where, f"[set] {exc}")
     for a in spec.axes:
         try:
             scale = spec._baseline_value(base, a.key) if a.relative else 1.0
-            for v in a.bounds:
+            # the bounds decide the checked constraints (a positive radius, mass or limit); a list's every value
+            # and a seed axis's (whole numbers, not a bound) are checked one by one
+            for v in _values_to_check(a):
                 apply_overrides(base, system, {a.key: v * scale})
         except InputError as exc:
             _err(where, f"[[axis]] {a.key!r}: {exc}")
@@ -464,6 +535,18 @@ def _validate_keys(spec: SweepSpec, where: str):
                     apply_overrides(base, system, {k: v})
             except InputError as exc:
                 _err(where, f"[montecarlo.box] {k!r}: {exc}")
+
+
+def _values_to_check(a: Axis):
+    """The values of axis ``a`` that :func:`_validate_keys` tries: its bounds, every value of a list, and every
+    value of a noise seed axis (at most SEED_LIMIT: more could not all be distinct whole seeds)."""
+    if a.scale == "list":
+        return [float(v) for v in a.source]
+    if parse_key(a.key).group == "noise" and parse_key(a.key).name == "seed":
+        if a.size > SEED_LIMIT:
+            raise InputError(f"{a.size} seeds: at most 2^24 distinct whole numbers 0 <= seed < 2^24")
+        return [float(v) for v in a.values]
+    return list(a.bounds)
 
 
 def load_spec(path) -> SweepSpec:

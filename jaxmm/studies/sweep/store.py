@@ -45,6 +45,7 @@ import errno
 import hashlib
 import json
 import os
+import re
 import shutil
 import socket
 import time
@@ -56,8 +57,9 @@ import numpy as np
 from ...errors import InputError
 from ...io import naming, provenance
 from ...io import write_text_atomic as atomic_write
-from ...keys import key_units
+from ...keys import key_units, parse_key
 from ...outcomes import NO_OUTCOME, OUTCOMES, flag_attrs, outcome_attrs
+from ...scenarios import path_summary
 from ...summaries import METRICS, SUBSYSTEMS
 from ...systems import get_system
 from ...systems.theory import bit_texts
@@ -87,6 +89,15 @@ VARIABLES["dt_refinements"] = (
 )
 VARIABLES["conditions_violated"] = ((), True, dict(units="1", long_name="sufficient gain conditions violated "
                                                    "(bitmask; K2 against the run's own sup ||K_l||)"))  # fmt: skip
+VARIABLES["start_margin"] = (
+    (),
+    False,
+    dict(
+        units="1",
+        long_name="1 - c l of the platform's start as requested "
+        "in Frenet coordinates (init.*; inf: a pose); <= 0: outside the chart",
+    ),
+)
 METRIC_DIMS = {name: v[0] for name, v in VARIABLES.items()}
 LABEL_LONG_NAMES = {"subsystem": "error subsystem (platform: ||(l, theta~)||; arm: ||xi_m|| or ||(e_p, e_s)||)",
                     "tau": "input (the system's tau_names)", SAMPLE_DIM: "Monte-Carlo sample index"}  # fmt: skip
@@ -95,7 +106,7 @@ LABEL_LONG_NAMES = {"subsystem": "error subsystem (platform: ||(l, theta~)||; ar
 def dim_name(key: str) -> str:
     """The Dataset name of a swept override key: ``gains.K2`` -> ``gains_K2`` (a Python identifier, so that
     ``ds.sel(gains_K2=10)`` works; the key itself is kept as the coordinate's ``key`` attribute)."""
-    return key.replace(".", "_")
+    return re.sub(r"\W", "_", key)  # plant.tau_max.tau_R+tau_L -> plant_tau_max_tau_R_tau_L
 
 
 def _key_attrs(spec: SweepSpec, key: str, relative: bool = False, scale: str | None = None) -> dict:
@@ -304,7 +315,7 @@ class SweepStore:
             spec_toml=s.text, spec_path=str(s.path), description=s.description, system=s.system, mode=s.mode,
             scenario=s.scenario, t_final=s.t_final, dt_requested=s.dt, dt_used=dt_used, precision=s.dtype,
             coriolis=s.coriolis, correction=int(s.correction), outcome_names=json.dumps(list(OUTCOMES)),
-            rhs=self.rhs_kind or s.rhs, dt_max=s.dt_max, dt_safety=s.dt_safety,
+            rhs=self.rhs_kind or s.rhs, dt_max=s.dt_max, dt_safety=s.dt_safety, **_scenario_attrs(s),
             summary_config=json.dumps(vars(s.summary)), provenance=json.dumps(provenance(device)),
         )  # fmt: skip
 
@@ -446,6 +457,16 @@ class SweepStore:
 
     def is_complete(self) -> bool:
         return (self.dir / COMPLETE).exists()
+
+
+def _scenario_attrs(spec: SweepSpec) -> dict:
+    """What the report needs to know of the scenario beyond the axes: the paths (kind, direction, baseline numbers,
+    JSON), whether actuator limits or measurement noise take part anywhere (0/1)."""
+    base = spec.baseline()
+    swept = [parse_key(k) for k in spec.swept_keys]
+    limits = base.plant.tau_max is not None or any(k.name == "tau_max" for k in swept)
+    noise = base.task.sensor is not None or any(k.group == "noise" for k in swept)
+    return dict(paths=json.dumps(path_summary(spec.system, base.task)), limits=int(limits), noise=int(noise))
 
 
 def _why(exc: BaseException) -> str:
