@@ -249,7 +249,9 @@ def test_tune_dt_auto_picks_the_class_the_stiffest_grid_corner_needs(tmp_path):
     root = (10 + np.sqrt(100 - 4 * 0.1)) / 2
     assert root * 0.125 <= SAFETY * RK4_STABILITY_BOUND < root * 0.25
     assert rec["dt_requested"] == "auto" and rec["dt"] == pytest.approx(0.125)
-    assert rec["warnings"] == [] and all(row["numerics"] is None for row in rec["validation"].values())
+    # resolved everywhere (the step check may still note that halving dt moves the objective by ~1 %)
+    assert all(row["numerics"] is None for row in rec["validation"].values())
+    assert not [w for w in rec["warnings"] if "unresolved" in w or "non-finite" in w], rec["warnings"]
 
 
 def test_tune_validation_warns_about_an_unresolved_gain_set():

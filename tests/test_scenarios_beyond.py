@@ -163,6 +163,7 @@ def _sensor(system, sigma=0.0):
     return Sensor(seed=jnp.asarray(3.0), sigma=jnp.full(n, sigma), bias=jnp.zeros(n), sample=jnp.zeros(n))
 
 
+@pytest.mark.slow  # derives a configuration of its own and compiles its reference: ~45 s
 def test_generated_form_of_a_curved_limited_noisy_loop():
     """(nh,nh) dynamic on a circle, with binding torque limits and a measurement-noise input: one closed form,
     no fallback, equal to the reference to 1e-12 (saturated and unsaturated states alike)."""
@@ -407,6 +408,7 @@ def _rk4_amplification(h):
     return 1 - h + h**2 / 2 - h**3 / 6 + h**4 / 24
 
 
+@pytest.mark.slow  # 15-20 s; the default suite's budget
 def test_steady_state_rms_of_the_arm_loop_under_noise_matches_the_stationary_variance():
     """Kinematic (nh,nh) arm, Lambda = lam I, noise of standard deviation sigma on the measured th3, drawn per RK4
     step and held over it. Linearised at xi_m = 0 the loop is xi' = -lam (xi + D n_k), D = d xi_m / d th3, and RK4
@@ -547,6 +549,7 @@ def _cli(argv, monkeypatch):
     return rc, out.getvalue(), err.getvalue()
 
 
+@pytest.mark.slow  # 15-20 s; the default suite's budget
 def test_cli_simulate_on_a_circle_with_limits_and_noise(tmp_path, monkeypatch):
     out = tmp_path / "run"
     rc, stdout, stderr = _cli(["simulate", "--system", "nhnh", "--mode", "kinematic", "--t-final", "0.5",

@@ -90,6 +90,7 @@ def test_kernel_derivative_is_the_per_step_paths():
     assert S.n_x == args["x0"].shape[-1]
 
 
+@pytest.mark.slow  # 15 s; the default suite's budget
 def test_kernel_equals_the_per_step_path_under_a_binding_torque_limit():
     """Actuator limits that bind: the clip in the right-hand side and the saturated evaluations' count folded into
     the kernel's summaries (saturation_fraction; tail_rms_error beside it) are the per-step path's, and the limits
