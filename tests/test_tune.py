@@ -368,6 +368,9 @@ def test_cli_choices_agree_with_the_library():
         (["--gains", "gains.k3", "--mismatch", "0.8,-1"], "--mismatch"),
         (["--gains", "gains.k3", "--grid-span", "1"], "--grid-span"),
         (["--gains", "gains.k3", "--starts", "0"], "--starts"),
+        (["--gains", "gains.k3", "--set", "gains.kx=1"], "gains.kx"),
+        (["--gains", "gains.k3", "--set", "plant.m_p=-1"], "plant.m_p"),
+        (["--gains", "gains.k3", "--set", "noise.sigma_q=0.01"], "noise"),
     ],
 )
 def test_cli_rejects_bad_input(tmp_path, extra, needle):
@@ -375,6 +378,28 @@ def test_cli_rejects_bad_input(tmp_path, extra, needle):
     with pytest.raises(jaxmm.InputError, match=re.escape(needle)):
         run(["tune", "--system", "nhh", "--out", str(out), *extra])
     assert not out.exists()  # nothing written before the input is checked
+
+
+def test_cli_set_gives_the_objective_its_base_scenario(tmp_path, monkeypatch):
+    """--set plant.tau_max=... (tuning under torque limits) reaches the objective, the starts and auto_dt."""
+    from jaxmm.studies import tune as T
+
+    seen = {}
+
+    class Captured(Exception):
+        pass
+
+    def capture(*a, **k):
+        seen.update(k)
+        raise Captured
+
+    monkeypatch.setattr(T, "RolloutObjective", capture)
+    with pytest.raises(Captured):
+        run(["tune", "--system", "nhnh", "--mode", "dynamic", "--gains", "gains.K2", "--set", "plant.tau_max=3",
+             "--set", "gains.K1=2", "--out", str(tmp_path / "t")])  # fmt: skip
+    base = seen["base"]
+    np.testing.assert_array_equal(base.plant.tau_max, np.full(4, 3.0))
+    assert float(base.gains.K1) == 2.0 and not (tmp_path / "t").exists()
 
 
 def _cli_tiny(tmp_path, iters):
@@ -414,8 +439,7 @@ def test_cli_tiny_run_converges_and_writes_tune_json_and_a_self_contained_report
         assert "can vary by" in text and "kinematic mode" in text
 
 
-@pytest.mark.slow
-def test_cli_run_stopped_by_the_cap_says_so_everywhere(tmp_path, capsys):
+def test_cli_run_stopped_by_the_cap_says_so_everywhere(tmp_path, capsys):  # the default suite's end-to-end CLI run
     out, _ = _cli_tiny(tmp_path, 1)  # one iteration from k3 = 1: far from the optimum
     stdout = capsys.readouterr().out
     rec = json.loads((out / "tune.json").read_text())

@@ -81,6 +81,10 @@ def add_parser(sub):
     p.add_argument("--mismatch", default="0.8,1.25", metavar="F1,F2,...|none",
                    help="factors on the plant's masses and inertias for the robustness check (dynamic mode)",
                    )  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a value of the base scenario (the paper's), as in simulate; e.g. --set "
+                   "plant.tau_max=5 tunes under torque limits (the plant clips, the controller does not know); "
+                   "repeatable; noise.* keys are refused (the differentiable rollout is noise-free)")  # fmt: skip
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=run)
@@ -143,6 +147,7 @@ def run(args, ctx) -> int:
 
     from ..errors import NumericsWarning
     from ..io import provenance, write_json_atomic
+    from ..scenarios import apply_overrides, scenario
     from ..studies import tune as T
     from ..systems import get_system
 
@@ -150,6 +155,11 @@ def run(args, ctx) -> int:
     weights, tau_max, factors = _check_args(args)
     keys = T.check_keys(args.system, args.gains.split(","))
     system = get_system(args.system)
+    base = apply_overrides(scenario(system), system, args.set)  # InputError naming a bad key or value
+    if base.task.sensor is not None:
+        raise InputError("--set noise.*: tune's rollouts are noise-free (no per-step draws in the differentiable "
+                         "rollout); tune without noise, then check the tuned gains with `jaxmm simulate --set "
+                         "noise...`")  # fmt: skip
     tau_names = system.tau_names
     if len(tau_max) not in (1, len(tau_names)):
         raise InputError(f"--tau-max: expected one number or {len(tau_names)} (one per input {', '.join(tau_names)}), "
@@ -164,21 +174,21 @@ def run(args, ctx) -> int:
     val_seed = args.seed + 1_000_003
     dt = args.dt
     if dt == "auto":  # one step for the study, from the stiffness at the training and validation starts
-        starts = [T.initial_states(system, args.n_init, s, args.spread) for s in (args.seed, val_seed)]
-        dt = T.auto_dt(system, keys, jnp.concatenate(starts), mode=args.mode, t_final=args.t_final,
+        starts = [T.initial_states(system, args.n_init, s, args.spread, base=base) for s in (args.seed, val_seed)]
+        dt = T.auto_dt(system, keys, jnp.concatenate(starts), mode=args.mode, t_final=args.t_final, base=base,
                        dt_max=args.dt_max, span=args.grid_span, bounds=bounds, backend=ctx.settings.backend,
                        settings=ctx.settings, log=ctx.log)  # fmt: skip
         ctx.say(f"--dt auto: dt = {dt:.4g} s (from the stiffness at the starts, at the paper gains and at "
                 f"{args.grid_span:g}x them)")  # fmt: skip
-    obj = T.RolloutObjective(args.system, keys, mode=args.mode, t_final=args.t_final, dt=dt,
+    obj = T.RolloutObjective(args.system, keys, mode=args.mode, t_final=args.t_final, dt=dt, base=base,
                              objective=args.objective, error_weights=weights, time_weight=args.time_weight,
                              tol=args.tol, torque_weight=args.torque_weight,
                              tau_max=tau_max if len(tau_max) > 1 else tau_max[0], backend=ctx.settings.backend,
                              settings=ctx.settings, log=ctx.log)  # fmt: skip
     t0 = time.perf_counter()
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    x_train = T.initial_states(obj.system, args.n_init, args.seed, args.spread).astype(dtype)
-    x_val = T.initial_states(obj.system, args.n_init, val_seed, args.spread).astype(dtype)
+    x_train = T.initial_states(obj.system, args.n_init, args.seed, args.spread, base=base).astype(dtype)
+    x_val = T.initial_states(obj.system, args.n_init, val_seed, args.spread, base=base).astype(dtype)
     ctx.say(f"tuning {list(keys)} of {obj.system.name} ({args.mode}), objective {args.objective}, "
             f"{obj.n_steps} RK4 steps of {obj.dt:.6g} s, right-hand side {obj.field.kind}; the first gradient "
             "evaluation compiles the differentiable rollout (tens of seconds to minutes)")  # fmt: skip
@@ -215,7 +225,7 @@ def run(args, ctx) -> int:
         command=[PROG, *ctx.argv], system=obj.system.name, mode=obj.mode, keys=list(keys), t_final=obj.t_final,
         dt_requested=args.dt, dt_max=args.dt_max if args.dt == "auto" else None, dt=obj.dt, n_steps=obj.n_steps,
         rhs=obj.field.kind, checkpoint_block=obj.block, n_init=args.n_init, seed=args.seed, validation_seed=val_seed,
-        spread=args.spread, grid_points=args.grid,
+        spread=args.spread, overrides=list(args.set), grid_points=args.grid,
         grid_span=args.grid_span, widen=args.widen, starts=args.starts, lr=args.lr,
         state_names=list(obj.system.state_names), tau_names=list(obj.system.tau_names),
         provenance=provenance(),
