@@ -137,6 +137,7 @@ def _execution(out: Path) -> dict:
 # =============================================================================================
 # Dask
 # =============================================================================================
+@pytest.mark.slow  # a Dask LocalCluster of fresh workers: ~65 s
 def test_local_cluster_equals_single_process(spec_path, reference, tmp_path):
     pytest.importorskip("distributed")
     out = tmp_path / "out"

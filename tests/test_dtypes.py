@@ -11,9 +11,10 @@ from helpers import DTYPE_TOL, rel
 
 import jaxmm
 
-# float32 compiles the generated XLA form (the C kernels are float64): (nh,nh) dynamic by default, the rest slow
-CASES = [("nhnh", "dynamic"), *(pytest.param(*c, marks=pytest.mark.slow) for c in
-                                (("nhh", "dynamic"), ("nhnh", "kinematic"), ("nhh", "kinematic")))]  # fmt: skip
+# float32 compiles the generated XLA form (the C kernels are float64; the (nh,nh) dynamic form takes ~50 s on 2
+# cores): (nh,h) kinematic by default, the rest with -m slow
+CASES = [("nhh", "kinematic"), *(pytest.param(*c, marks=pytest.mark.slow) for c in
+                                 (("nhnh", "dynamic"), ("nhh", "dynamic"), ("nhnh", "kinematic")))]  # fmt: skip
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])

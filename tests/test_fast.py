@@ -61,13 +61,14 @@ def test_rhs_matches_reference_at_random_states(name, mode, backend):
     S_ = jaxmm.get_system(name)
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
     g = dataclasses.replace(g, k2=0.7, K1=13.0)  # not the paper's numbers: no special values
+    # Jitted: the reference vmapped op by op takes 20+ s to dispatch (3-4 s compiled).
     # xla runs on FAST_JAX (jaxmm.fastmath's sin/cos/atan2), the namespace used on CPU; the plain-jnp and
     # NumPy namespaces run the same source (test_numpy_namespace..., test_closed_form_of_small_functions...).
     fast = _field(S_, mode, (S_.paper_state(), (g, p, p, task)), backend)
     assert fast.kind == f"generated ({backend})"
     xs = _random_inputs(S_, 61, seed=sum(map(ord, name + mode)))  # 61: not a whole number of C blocks
-    ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task, mode=mode))(xs)
-    got = jax.vmap(lambda x: fast(x, (g, p, p, task)))(xs)
+    ref = jax.jit(jax.vmap(lambda x: S_.rhs(x, g, p, p, task, mode=mode)))(xs)
+    got = jax.jit(jax.vmap(lambda x: fast(x, (g, p, p, task))))(xs)
     errs = jax.tree_util.tree_map(_rel, ref, got)
     assert max(jax.tree_util.tree_leaves(errs)) < TOL, errs
     # the xdot-only variant (RK4's stages 2-4; with C a kernel of its own, whose FMA contractions may differ)
@@ -83,12 +84,12 @@ def test_rhs_matches_reference_under_model_mismatch(backend):
     plant = dataclasses.replace(nominal, m_p=13.0, I_w=0.08, a2=0.12)
     fast = _field(S_, "dynamic", (S_.paper_state(), (g, plant, nominal, task)), backend, exact=False)
     xs = _random_inputs(S_, 32, seed=3)
-    ref = jax.vmap(lambda x: S_.rhs(x, g, plant, nominal, task))(xs)
-    got = jax.vmap(lambda x: fast(x, (g, plant, nominal, task)))(xs)
+    ref = jax.jit(jax.vmap(lambda x: S_.rhs(x, g, plant, nominal, task)))(xs)
+    got = jax.jit(jax.vmap(lambda x: fast(x, (g, plant, nominal, task))))(xs)
     assert max(jax.tree_util.tree_leaves(jax.tree_util.tree_map(_rel, ref, got))) < TOL
     # ... and it does read the plant: the exact-model closed form gives a different answer here
     exact = _field(S_, "dynamic", (S_.paper_state(), (g, nominal, nominal, task)), backend)
-    wrong = jax.vmap(lambda x: exact(x, (g, plant, nominal, task)))(xs)
+    wrong = jax.jit(jax.vmap(lambda x: exact(x, (g, plant, nominal, task))))(xs)
     assert _rel(ref[0], wrong[0]) > 1e-3
 
 
@@ -124,7 +125,7 @@ def test_numpy_namespace_is_a_vectorised_numpy_rhs():
     xs = np.asarray(_random_inputs(S_, 16, seed=5))
     xdot_np, info_np = cf(xs, g, p, task, ops=namespaces.NUMPY)
     assert isinstance(xdot_np, np.ndarray) and xdot_np.shape == (16, S_.n_x)
-    xdot_ref, info_ref = jax.vmap(lambda x: S_.rhs(x, g, p, p, task))(jnp.asarray(xs))
+    xdot_ref, info_ref = jax.jit(jax.vmap(lambda x: S_.rhs(x, g, p, p, task)))(jnp.asarray(xs))
     assert _rel(xdot_ref, xdot_np) < TOL
     assert _rel(info_ref.stiffness, info_np.stiffness) < TOL
     # one unbatched state (the per-rollout NumPy rhs a scipy loop calls): scalar outputs stay 0-d

@@ -88,6 +88,7 @@ def test_this_process_uses_every_core():
 
 
 @pytest.mark.skipif(len(jax.devices()) < 2, reason="needs two host devices (a multi-core machine)")
+@pytest.mark.slow  # compiles the reference rollout twice: ~30 s; the sweep test below checks two devices by default
 def test_sharded_batch_matches_one_device():
     """The batch split over the devices gives the one-device numbers to rounding, and the output is sharded."""
     n = len(jax.devices())

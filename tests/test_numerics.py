@@ -150,7 +150,7 @@ def test_step_info_det_is_the_closed_form_det_J(rhs):
     field = Simulator("nhh", t_final=1.0, dt=1e-3, rhs=rhs).field(
         *Simulator("nhh", t_final=1.0, dt=1e-3).prepare()[:2]
     )  # fmt: skip
-    info = jax.vmap(lambda x: field(x, (g, p, p, task))[1])(jnp.asarray(xs))
+    info = jax.jit(jax.vmap(lambda x: field(x, (g, p, p, task))[1]))(jnp.asarray(xs))
     np.testing.assert_allclose(info.det, det_J_closed_form(xs[:, 5], p), rtol=1e-12, atol=1e-14)
 
 

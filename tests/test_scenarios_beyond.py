@@ -150,8 +150,8 @@ def _agreement(system, mode, task, plant, n=24, sensor_samples=False):
             samples
         )
     axes = 0 if sensor_samples else None
-    ref = jax.vmap(lambda x, t: S.rhs(x, g, plant, plant, t, mode=mode), in_axes=(0, axes))(xs, tasks)
-    got = jax.vmap(lambda x, t: fast(x, (g, plant, plant, t)), in_axes=(0, axes))(xs, tasks)
+    ref = jax.jit(jax.vmap(lambda x, t: S.rhs(x, g, plant, plant, t, mode=mode), in_axes=(0, axes)))(xs, tasks)
+    got = jax.jit(jax.vmap(lambda x, t: fast(x, (g, plant, plant, t)), in_axes=(0, axes)))(xs, tasks)
     errs = jax.tree_util.tree_map(_rel, ref, got)
     assert max(jax.tree_util.tree_leaves(errs)) < TOL, errs
     return got
