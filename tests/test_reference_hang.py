@@ -66,7 +66,8 @@ def test_reference_batch_4096_completes(system, devices):
     assert f"devices {devices} " in out.stdout, out.stdout
 
 
-@pytest.mark.parametrize("system", ["nhnh", pytest.param("nhh", marks=pytest.mark.slow)])
+@pytest.mark.slow  # compiles the reference rollout and stiffness estimate: ~13 s each
+@pytest.mark.parametrize("system", ["nhnh", "nhh"])
 def test_compiled_reference_rollout_has_no_lapack_calls(system):
     sim = jaxmm.Simulator(system, t_final=0.002, dt=1e-3, rhs="reference")
     x0 = np.tile(np.asarray(sim.system.paper_state()), (8, 1))

@@ -255,7 +255,7 @@ def set_path_pose(path, x, e):
     return jnp.concatenate([p, (th_r + e[1])[None]])
 
 
-@pytest.mark.parametrize("direction", ["ccw", "cw"])
+@pytest.mark.parametrize("direction", ["ccw", pytest.param("cw", marks=pytest.mark.slow)])
 def test_samson_on_a_circle_converges_at_the_linearised_rate(direction):
     """From a small offset, the fitted tail rate of ||(l, th~)|| is the slow root of r^2 + k3 r + k2 v^2 on
     circles of every radius (both gain sets have real roots; the fast mode has decayed by e^-20 in the tail). The
