@@ -255,10 +255,20 @@ def compiler() -> str:
     return os.environ.get("CC", "cc")
 
 
+def _c_double(v) -> str:
+    """A C literal for a float64 input (paths may carry infinite numbers, e.g. an unbounded parameter range)."""
+    v = float(v)
+    if v != v:
+        return '__builtin_nan("")'
+    if v in (float("inf"), float("-inf")):
+        return "__builtin_inf()" if v > 0 else "(-__builtin_inf())"
+    return repr(v)
+
+
 def build(gen: Generated, directory: str) -> tuple[str, float]:
     """Write and compile the floor program; returns (executable, compile seconds)."""
     main = string.Template(MAIN).substitute(
-        NX=gen.n_x, NIN=len(gen.in_values), BASE=", ".join(repr(float(v)) for v in gen.in_values), BLOCK=gen.block
+        NX=gen.n_x, NIN=len(gen.in_values), BASE=", ".join(map(_c_double, gen.in_values)), BLOCK=gen.block
     )
     src, exe = os.path.join(directory, f"{gen.block}.c"), os.path.join(directory, gen.block)
     with open(src, "w") as f:
