@@ -1,4 +1,4 @@
-"""Desired paths and Frenet coordinates (MODEL.md section 5, paper (12)-(15), (23)-(24)).
+"""Desired paths and Frenet coordinates (docs/model.md section 5, paper (12)-(15), (23)-(24)).
 
 Planar paths implement ``position(s) (2,)``, ``tangent_angle(s)``,
 ``curvature(s)`` (signed, positive turning left) and ``project(p) -> s``.

@@ -43,7 +43,8 @@ class Scenario:
 
 
 def scenario(system: str | System, name: str = "paper") -> Scenario:
-    """A named scenario (MODEL.md section 7); only "paper" exists."""
+    """A named scenario (docs/model.md section 7): only "paper" (its paths, limits and noise are changed with
+    :func:`apply_overrides` and :func:`set_path`)."""
     system = get_system(system)
     if name not in SCENARIOS:
         raise InputError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}")

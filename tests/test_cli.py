@@ -132,7 +132,7 @@ def test_trajectory_contents(run):
 
 
 def test_nhh_initial_error_matches_spec(nhh_run):
-    # MODEL.md section 2: the printed q_r(0) is within 5.1e-6 of Pi(0), off only in z.
+    # docs/model.md section 2: the printed q_r(0) is within 5.1e-6 of Pi(0), off only in z.
     d = load_npz(nhh_run["out"] / "trajectory.npz")
     e0 = np.array([d["e_x"][0], d["e_y"][0], d["e_z"][0]])
     assert 0 < np.linalg.norm(e0) < 5.1e-6
@@ -382,7 +382,7 @@ def test_console_script(tmp_path):
     d = load_npz(out / "trajectory.npz")
     np.testing.assert_array_equal(d["state"][0], expected_x0("nhnh"))
     assert d["t"][-1] == pytest.approx(0.1)
-    # MODEL.md section 8: the arm's Frenet errors at the paper pose, a float64 (x64 mode) number.
+    # docs/model.md section 8: the arm's Frenet errors at the paper pose, a float64 (x64 mode) number.
     assert d["l_m"][0] == pytest.approx(-0.0600561, abs=1e-7)
     assert d["theta_m_err"][0] == pytest.approx(0.0894792, abs=1e-7)
     assert d["state"].dtype == np.float64

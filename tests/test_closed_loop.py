@@ -3,7 +3,7 @@
 References are independent of the code under test: scipy's DOP853 at tight
 tolerances for the trajectories, ``scipy.linalg.expm`` for the arm's linear
 error dynamics, and Frenet coordinates and Lyapunov functions written out
-here from MODEL.md (straight line y = sqrt2/2, circles) rather than taken
+here from docs/model.md (straight line y = sqrt2/2, circles) rather than taken
 from ``jaxmm.paths``.
 """
 
@@ -27,7 +27,7 @@ SYSTEMS = ("nhnh", "nhh")
 DT = 1e-3
 
 
-# --- independent references (MODEL.md sections 3 and 5) -------------------------------------
+# --- independent references (docs/model.md sections 3 and 5) -------------------------------------
 def wrap(a):
     """Wrap to (-pi, pi] (written out here, not jaxmm.paths.wrap_angle)."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
@@ -61,7 +61,7 @@ def pendulum_xi(q_r):
 
     Tip (25): x = sum l_i cos phi_i, z = sum l_i sin phi_i, th_m = phi_3; the circle has
     centre (1, 0.6), radius 0.25, clockwise, so l_m = d - 0.25 and the tangent angle is
-    atan2(dz, dx) - pi/2 (MODEL.md section 3).
+    atan2(dz, dx) - pi/2 (docs/model.md section 3).
     """
     params = jaxmm.NHNH.Params()
     phi = np.cumsum(q_r[..., :3], axis=-1)
@@ -125,13 +125,13 @@ def test_20s_rollout_matches_dop853(paper_dynamic):
 
 @pytest.mark.parametrize("paper_dynamic", ["nhh"], indirect=True)
 def test_alternative_coriolis_changes_the_closed_loop(paper_dynamic):
-    """MODEL.md section 4: at the (nh,h) paper gains the 3 s end states of the two factorizations
+    """docs/model.md section 4: at the (nh,h) paper gains the 3 s end states of the two factorizations
     (both with C_K) differ by up to 3.5 (rad/s), since the controller uses C* + C_K."""
     sim, res, _ = paper_dynamic
     alt = jaxmm.Simulator("nhh", t_final=3.0, dt=DT, coriolis="alternative").run()
     (i3,) = np.flatnonzero(np.isclose(res.t, 3.0, rtol=0, atol=1e-9))
     diff = np.abs(alt.state[-1] - res.state[i3])
-    # MODEL.md gives one decimal (measured 3.543, in th3dot).
+    # docs/model.md gives one decimal (measured 3.543, in th3dot).
     assert diff.max() == pytest.approx(3.5, abs=0.05), diff
     assert jaxmm.NHH.state_names[int(np.argmax(diff))] == "th3dot"
 

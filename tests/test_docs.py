@@ -368,3 +368,7 @@ def test_user_docs_do_not_point_at_files_users_lack():
         text = path.read_text()
         assert "../shared" not in text and "/work/shared" not in text, path
     assert "docs/model.md" in readme
+    # ... nor do the sources' citations (they cite docs/model.md's sections)
+    sources = [*sorted((ROOT / "jaxmm").rglob("*.py")), ROOT / "docs" / "model.md"]
+    cites = [p for p in sources if "MODEL.md" in p.read_text()]
+    assert not cites, cites

@@ -1,10 +1,10 @@
-"""The two mechanisms and their reduced dynamics against independent references (MODEL.md sections 1-4, 8).
+"""The two mechanisms and their reduced dynamics against independent references (docs/model.md sections 1-4, 8).
 
-The references are written here from MODEL.md's body descriptions, not from
+The references are written here from docs/model.md's body descriptions, not from
 ``jaxmm.models``: the kinetic energy T(q, qdot) and potential U(q) of each
 mechanism are typed directly (platform translation + yaw, then every arm body
 with its stated centre and rotational energy, through the base frame of
-MODEL.md section 1) and differentiated with autodiff. ``jaxmm`` builds Q from
+docs/model.md section 1) and differentiated with autodiff. ``jaxmm`` builds Q from
 point-mass Jacobians and angular-rate rows instead, so agreement is a real check.
 """
 
@@ -29,17 +29,17 @@ FACTORIZATIONS = ["christoffel", "alternative"]
 
 
 # --------------------------------------------------------------------------------------------------
-# Independent references, typed from MODEL.md
+# Independent references, typed from docs/model.md
 # --------------------------------------------------------------------------------------------------
 def _to_world(q_m, P, p_b):
-    """MODEL.md section 1: base-frame point (x_b, y_b, z_b) -> world."""
+    """docs/model.md section 1: base-frame point (x_b, y_b, z_b) -> world."""
     x, y, th = q_m[0], q_m[1], q_m[2]
     c, s = jnp.cos(th), jnp.sin(th)
     return jnp.stack([x + (P.d + p_b[0]) * c - p_b[1] * s, y + (P.d + p_b[0]) * s + p_b[1] * c, P.h + p_b[2]])
 
 
 def _rtr_centres(q, P):
-    """World mass centres of RTR links 1, 2, 3 (MODEL.md section 2), (3, 3)."""
+    """World mass centres of RTR links 1, 2, 3 (docs/model.md section 2), (3, 3)."""
     th1, th2, th3 = q[3], q[4], q[5]
     c1, s1 = jnp.cos(th1), jnp.sin(th1)
     zero = 0.0 * th1
@@ -67,7 +67,7 @@ def _rtr_U(q, P):
 
 
 def _pend_centres(q, P):
-    """World mass centres (mid-link) of pendulum rods 1, 2, 3 (MODEL.md section 3), (3, 3); and phi (3,)."""
+    """World mass centres (mid-link) of pendulum rods 1, 2, 3 (docs/model.md section 3), (3, 3); and phi (3,)."""
     phi = jnp.stack([q[3], q[3] + q[4], q[3] + q[4] + q[5]])
     lengths = (P.l1, P.l2, P.l3)
     joint_x, joint_z = 0.0 * q[3], 0.0 * q[3]
@@ -146,7 +146,7 @@ def _el_coriolis(system, q, qd, P):
 
 
 def _ref_C(system, q, qd, P, factorization):
-    """Coriolis matrices from MODEL.md section 4, built from the independent Q(q).
+    """Coriolis matrices from docs/model.md section 4, built from the independent Q(q).
 
     Christoffel: C_kj = 1/2 sum_i (dQ_kj/dq_i + dQ_ki/dq_j - dQ_ij/dq_k) qdot_i.
     Alternative: C = dQ/dt - 1/2 (d(Q qdot)/dq)^T.
@@ -209,7 +209,7 @@ def _wrong_C(dQ, qd):
 
 
 def _structural_checks(system, C_fns, q, zeta, tau, P):
-    """MODEL.md section 4's three checks for candidate Coriolis matrix functions ``C(dQ, qdot)``.
+    """docs/model.md section 4's three checks for candidate Coriolis matrix functions ``C(dQ, qdot)``.
 
     Returns (len(C_fns), 3) residuals (skew, energy, euler_lagrange), each normalised so that a
     pass is at rounding level:
@@ -343,7 +343,7 @@ def _arm():
 
 
 # --------------------------------------------------------------------------------------------------
-# 1. MODEL.md section 8 numbers
+# 1. docs/model.md section 8 numbers
 # --------------------------------------------------------------------------------------------------
 # The spec prints 6-7 decimals; agreement to 1e-6 absolute is agreement on every printed digit
 # (rounding to 6 decimals is off by at most 5e-7).
@@ -443,7 +443,7 @@ def test_coriolis_vector_matches_euler_lagrange(system, factorization, seed):
 @pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: s.name)
 @pytest.mark.parametrize("factorization", FACTORIZATIONS)
 def test_coriolis_matrices_match_reference_formulas(system, factorization):
-    # The whole matrix, not only C qdot: MODEL.md section 4's formulas applied to the independent Q.
+    # The whole matrix, not only C qdot: docs/model.md section 4's formulas applied to the independent Q.
     out = _evaluate(system, factorization, seed=2)
     # Exact derivatives on both sides, O(1-10) entries: rounding only (see EXACT).
     np.testing.assert_allclose(out["C"], out["C_ref"][factorization], rtol=0, atol=EXACT)
@@ -607,7 +607,7 @@ def _closed_form_arm(q_r, P, center=(1.0, 0.6), radius=0.25):
 
 
 def test_closed_form_reference_reproduces_section8():
-    # Guards the reference against sharing a typo with the code: it alone must give MODEL.md's numbers.
+    # Guards the reference against sharing a typo with the code: it alone must give docs/model.md's numbers.
     xi_ref, K_ref = _closed_form_arm(np.asarray(jaxmm.NHNH.paper_state()[3:7]), jaxmm.NHNH.Params())
     np.testing.assert_allclose(K_ref, K_L_PAPER, rtol=0, atol=PRINTED)
     np.testing.assert_allclose(xi_ref, XI_M_PAPER, rtol=0, atol=PRINTED)

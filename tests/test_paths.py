@@ -1,4 +1,4 @@
-"""Paths and Frenet coordinates against hand-computed and brute-force references (MODEL.md section 5)."""
+"""Paths and Frenet coordinates against hand-computed and brute-force references (docs/model.md section 5)."""
 
 from __future__ import annotations
 
@@ -101,7 +101,7 @@ def test_wrap_angle_random(a):
 # --------------------------------------------------------------------------------------------------
 def test_line_hand_values():
     h = np.sqrt(2.0) / 2
-    paper = Line(point=jnp.array([0.0, h]), angle=jnp.array(0.0))  # y = sqrt2/2 towards +x (MODEL.md 5)
+    paper = Line(point=jnp.array([0.0, h]), angle=jnp.array(0.0))  # y = sqrt2/2 towards +x (docs/model.md 5)
     # paper initial posture (0, 2, 3pi/4): 2 - sqrt2/2 to the left of the path
     _assert_frenet(_frenet(paper, jnp.array([0.0, 2.0]), jnp.array(0.75 * np.pi)), 2 - h, 0.75 * np.pi, 0.0, 0.0, 1.0)
     # below the line is the right side: l < 0; heading -pi/2 is theta~ = -pi/2
@@ -227,7 +227,7 @@ def test_parametric_projection_derivative_is_implicit_function_one(alpha, ratio,
 @given(alpha=_floats(-2.8, 2.8), ratio=_floats(0.3, 1.7))
 def test_parametric_projection_second_derivative(alpha, ratio):
     # The (nh,nh) controller differentiates u_r = -K_l^-1 Lambda xi_m along the motion, and K_l already
-    # holds first derivatives of theta~: the exact reference rate (MODEL.md 6) needs second derivatives
+    # holds first derivatives of theta~: the exact reference rate (docs/model.md 6) needs second derivatives
     # of the projection. The circle's are analytic; a ParametricCurve of the same circle must agree.
     p, h = _circle_point(alpha, ratio), jnp.array(0.3)
     Hc, Hp = np.asarray(_hess(CW_CIRCLE, p, h)), np.asarray(_hess(CW_CURVE, p, h))
@@ -302,7 +302,7 @@ def test_parametric_curve_against_brute_force(name):
 # Spatial paths
 # --------------------------------------------------------------------------------------------------
 def test_spatial_line():
-    # The (nh,h) arm path Pi(s) = (0.4, 0.866 s, 0.5 s + 0.5) (MODEL.md 2)
+    # The (nh,h) arm path Pi(s) = (0.4, 0.866 s, 0.5 s + 0.5) (docs/model.md 2)
     line = SpatialLine(point=jnp.array([0.4, 0.0, 0.5]), direction=jnp.array([0.0, 0.866, 0.5]))
     for s in (0.0, 0.1, 0.2, -0.3):
         np.testing.assert_allclose(line.position(jnp.array(s)), [0.4, 0.866 * s, 0.5 * s + 0.5], rtol=0, atol=1e-15)

@@ -196,7 +196,7 @@ def pendulum_ik(target, th1, params=None):
 def test_paper_start_keeps_arm_frenet_margin(sim_nhnh):
     d = sim_nhnh.run().diagnostics
     assert int(d.flags) == 0
-    # MODEL.md section 8: l_m(0) = -0.0600561, so 1 - c l_m = 1 - 4 * 0.0600561 at the start (the minimum);
+    # docs/model.md section 8: l_m(0) = -0.0600561, so 1 - c l_m = 1 - 4 * 0.0600561 at the start (the minimum);
     # the spec's 7 digits fix it to 2e-7, hence 1e-6.
     assert float(d.min_margin_arm) == pytest.approx(1 - 4 * 0.0600561, abs=1e-6)
 

@@ -274,7 +274,7 @@ def test_shipped_sweeps_sweep_what_they_say():
     assert [a.key for a in keys["rates_samson_k2_k3"].axes] == ["gains.k2", "gains.k3"]
     k2 = keys["nhnh_K2_vs_Kmax"]
     assert k2.system == "nhnh" and k2.axes[0].key == "gains.K2" and k2.axes[0].scale == "log"
-    assert k2.axes[0].values.min() < 3.2649191**2 / 2 < k2.axes[0].values.max()  # spans Kmax^2/2 (MODEL.md 8)
+    assert k2.axes[0].values.min() < 3.2649191**2 / 2 < k2.axes[0].values.max()  # spans Kmax^2/2 (docs/model.md 8)
     assert k2.axes[1].key.startswith("gains.Lambda")
 
 

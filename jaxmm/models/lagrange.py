@@ -10,7 +10,7 @@ rows ``w_r = A_r(q) . qdot``:
 so ``Q(q) = sum_k m_k J_k^T J_k + sum_r I_r A_r^T A_r`` follows from first
 derivatives of the body kinematics only. The Coriolis matrix comes from the
 derivative of ``Q`` (Christoffel symbols of the first kind), and the reduction
-of MODEL.md section 4 / paper (7), (10) gives
+of docs/model.md section 4 / paper (7), (10) gives
 
     Q* = G^T Q G,  C* = G^T (Q Gdot + C G),  D* = G^T dU/dq,  B* = G^T B,
     dQ*/dt,        C_K = 1/2 (dQ*/dt - C* - C*^T)          (paper (11)).
@@ -144,7 +144,7 @@ class Reduced:
 
 
 def reduce(mech: Mechanism, q, zeta, params, factorization: str = "christoffel") -> Reduced:
-    """The reduced model of MODEL.md section 4 at (q, zeta)."""
+    """The reduced model of docs/model.md section 4 at (q, zeta)."""
     G = mech.G(q, params)
     qdot = G @ zeta
     if factorization == "christoffel":

@@ -1,4 +1,4 @@
-"""A unicycle carrying an arm: the two mechanisms of MODEL.md sections 2 and 3.
+"""A unicycle carrying an arm: the two mechanisms of docs/model.md sections 2 and 3.
 
 Generalized coordinates q = (x, y, theta, q_r); q dot = G(q) zeta with
 G = blockdiag(G1, G2) and zeta = (v, omega, arm velocities).
@@ -27,7 +27,7 @@ POSITIVE_PARAMS = {
 
 @dataclasses.dataclass(frozen=True)
 class PlatformParams:
-    """The unicycle's parameters (MODEL.md section 1), shared by both mobile manipulators. SI units.
+    """The unicycle's parameters (docs/model.md section 1), shared by both mobile manipulators. SI units.
 
     ``d``, ``h``: the arm base frame's origin at platform point (d, 0, h).
     """

@@ -1,4 +1,4 @@
-"""Unicycle platform, class (2,0) (MODEL.md section 1, paper (16)).
+"""Unicycle platform, class (2,0) (docs/model.md section 1, paper (16)).
 
 Coordinates q_m = (x, y, theta): M is the midpoint of the driving-wheel axle
 and the platform's mass centre. Auxiliary velocities eta = (v, omega).
