@@ -198,6 +198,15 @@ def _sensor_names(system: System) -> tuple[str, ...]:
     return system.q_names + system.zeta_names
 
 
+def _measured_index(system, names, text: str, item: str) -> int:
+    """Index of a noise key's coordinate among the measured ones (q and zeta); InputError naming the key."""
+    if item not in names:
+        extra = " (a controller state: never measured)" if item in system.ctrl_names else ""
+        raise InputError(f"unknown key {text!r}: {item!r} is not a coordinate of q or zeta of "
+                         f"{system.name}{extra}; expected one of {list(names)}")  # fmt: skip
+    return names.index(item)
+
+
 def _apply_noise(task, system: System, items: list) -> object:
     """``task`` with its sensor changed by ``items`` [(Key, text, numbers)] (a zero sensor if it had none)."""
     names = _sensor_names(system)
@@ -215,13 +224,10 @@ def _apply_noise(task, system: System, items: list) -> object:
             continue
         target = sigma if k.name.startswith("sigma") else bias
         if k.item is not None:
-            if k.item not in names:
-                extra = " (a controller state: never measured)" if k.item in system.ctrl_names else ""
-                raise InputError(f"unknown key {text!r}: {k.item!r} is not a coordinate of q or zeta of "
-                                 f"{system.name}{extra}; expected one of {list(names)}")  # fmt: skip
+            i = _measured_index(system, names, text, k.item)
             if len(nums) != 1:
                 raise InputError(f"{text}: expected one number, got {nums}")
-            target[names.index(k.item)] = nums[0]
+            target[i] = nums[0]
         else:
             sl = blocks[k.name.split("_")[1]]
             n = sl.stop - sl.start
@@ -615,11 +621,7 @@ def _batch_noise(sensor, system: System, items: list, B: int):
             continue
         target = sigma if k.name.startswith("sigma") else bias
         if k.item is not None:
-            if k.item not in names:
-                extra = " (a controller state: never measured)" if k.item in system.ctrl_names else ""
-                raise InputError(f"unknown key {k.text!r}: {k.item!r} is not a coordinate of q or zeta of "
-                                 f"{system.name}{extra}; expected one of {list(names)}")  # fmt: skip
-            target[:, names.index(k.item)] = v
+            target[:, _measured_index(system, names, k.text, k.item)] = v
         else:
             target[:, blocks[k.name.split("_")[1]]] = v[:, None]
         if k.name.startswith("sigma") and np.any(sigma < 0):
