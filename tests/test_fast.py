@@ -72,7 +72,7 @@ def test_rhs_matches_reference_at_random_states(name, mode, backend):
     errs = jax.tree_util.tree_map(_rel, ref, got)
     assert max(jax.tree_util.tree_leaves(errs)) < TOL, errs
     # the xdot-only variant (RK4's stages 2-4; with C a kernel of its own, whose FMA contractions may differ)
-    assert _rel(jax.vmap(lambda x: fast.rate(x, (g, p, p, task)))(xs), got[0]) < 1e-13
+    assert _rel(jax.jit(jax.vmap(lambda x: fast.rate(x, (g, p, p, task))))(xs), got[0]) < 1e-13  # both jitted
 
 
 @pytest.mark.parametrize("backend", [pytest.param("xla", marks=pytest.mark.slow), pytest.param("c", marks=needs_c)])
