@@ -30,6 +30,9 @@ import subprocess
 import sys
 import tempfile
 
+sys.path.insert(0, os.path.dirname(__file__))
+import floor  # noqa: E402  (its C literal for a float64 input)
+
 MAIN = r"""
 #include <stdio.h>
 #include <stdlib.h>
@@ -93,7 +96,7 @@ def one(system_name, mode, blocks, reps, dt=1e-3):
         raise SystemExit(f"{system_name} {mode}: no C step kernel")
     vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
     main = string.Template(MAIN).substitute(
-        N_IN=len(vals), BASE=", ".join(repr(float(v)) for v in vals), NB=blocks, REPS=reps, NX=x0.size, DT=repr(dt),
+        N_IN=len(vals), BASE=", ".join(map(floor._c_double, vals)), NB=blocks, REPS=reps, NX=x0.size, DT=repr(dt),
         N_OUT=sum(int(np.prod(s)) for s in cf.out_shapes), NAME=cf.name,
     )  # fmt: skip
     cc = c.compiler(settings.cc)

@@ -12,6 +12,7 @@
 
 typedef double vd __attribute__((vector_size(8 * BLK)));
 typedef int64_t vl __attribute__((vector_size(8 * BLK)));
+typedef uint64_t vu __attribute__((vector_size(8 * BLK)));  /* logical shifts (AVX2 has no 64-bit arithmetic one) */
 #define VD(c) ((vd){0} + (double)(c))
 #define VL_TRUE ((vl){0} == (vl){0})
 #define VL_FALSE ((vl){0} != (vl){0})
@@ -22,9 +23,11 @@ JM_INLINE vl vsel_l(vl m, vl a, vl b) { return (m & a) | (~m & b); }
   JM_INLINE vd name(vd x) { vd r; for (int i = 0; i < BLK; i++) r[i] = f(x[i]); return r; }
 #define LANEWISE2(name, f) \
   JM_INLINE vd name(vd x, vd y) { vd r; for (int i = 0; i < BLK; i++) r[i] = f(x[i], y[i]); return r; }
+/* sqrt, floor, trunc and nearbyint become one vector instruction each (-fno-math-errno); the others stay libm
+   calls, one per lane: log and the inverse trigonometric functions, which the shipped loops and the summaries
+   use every step, have vector forms below. */
 LANEWISE1(vsqrt, sqrt) LANEWISE1(vfloor, floor) LANEWISE1(vtrunc, trunc) LANEWISE1(vrint, nearbyint)
-LANEWISE1(vtan, tan) LANEWISE1(vexp, exp) LANEWISE1(vlog, log) LANEWISE1(vtanh, tanh)
-LANEWISE1(vacos, acos) LANEWISE1(vasin, asin) LANEWISE1(vatan, atan) LANEWISE2(vpow, pow)
+LANEWISE1(vtan, tan) LANEWISE1(vexp, exp) LANEWISE1(vtanh, tanh) LANEWISE2(vpow, pow)
 
 JM_INLINE vd vfabs(vd x) { return (vd)((vl)x & ((vl){0} + INT64_MAX)); }
 JM_INLINE vl vsignbit(vd x) { return (vl)x < 0; }
@@ -32,13 +35,14 @@ JM_INLINE vd vmax(vd a, vd b) { return vsel((a > b) | (a != a), a, b); }  /* NaN
 JM_INLINE vd vmin(vd a, vd b) { return vsel((a < b) | (a != a), a, b); }
 JM_INLINE vd vsign(vd x) { return vsel(x > 0.0, VD(1.0), vsel(x < 0.0, VD(-1.0), x)); }
 JM_INLINE vl visfinite(vd x) { return (x - x) == 0.0; }
-/* Bit operations on integer values held as doubles (flag masks): exact below 2^53. */
-JM_INLINE vd vbitor(vd a, vd b) {
-  return __builtin_convertvector(__builtin_convertvector(a, vl) | __builtin_convertvector(b, vl), vd);
-}
-JM_INLINE vd vbitand(vd a, vd b) {
-  return __builtin_convertvector(__builtin_convertvector(a, vl) & __builtin_convertvector(b, vl), vd);
-}
+/* Bit operations on integer values held as doubles: the generated code's int32 values (flag masks, step indices),
+   exact. Without AVX-512 there is no vector double <-> int64 conversion (GCC converts lane by lane), so the bits
+   are reached through the mantissa: for an integer |v| < 2^31, v + 1.5 * 2^52 holds v's 32-bit two's complement in
+   its low word; the result's pattern r comes back as (2^52 + (r ^ 2^31)) - (2^52 + 2^31) = r. */
+JM_INLINE vl jm_int32_bits(vd a) { return (vl)(a + 0x1.8p52) & 0xffffffff; }
+JM_INLINE vd jm_int32_value(vl r) { return (vd)((r ^ 0x80000000) | 0x4330000000000000) - (0x1p52 + 0x1p31); }
+JM_INLINE vd vbitor(vd a, vd b) { return jm_int32_value(jm_int32_bits(a) | jm_int32_bits(b)); }
+JM_INLINE vd vbitand(vd a, vd b) { return jm_int32_value(jm_int32_bits(a) & jm_int32_bits(b)); }
 JM_INLINE vd vpowi(vd x, int n) { vd r = VD(1.0); for (int i = 0; i < n; i++) r *= x; return r; }
 JM_INLINE vd vfmod(vd a, vd b) {  /* C fmod (= lax.rem) for moderate quotients, without libm */
   vd q = vtrunc(a / b), r = a - q * b;
@@ -97,6 +101,38 @@ JM_INLINE vd vatan2(vd y, vd x) {
   p = vsel(swap != xneg, -p, p);
   vd res = m * pio4_hi + (m * pio4_lo + p);
   return vsel(vsignbit(y), -res, res);
+}
+
+/* Inverse sine, cosine and tangent through vatan2 (a libm call per lane cost 4 x 20 ns per vector: the (nh,h)
+   conditioning's arccos made 10 % of its kinematic loop's step). (1 - x)(1 + x) rather than 1 - x^2: exact
+   factors near |x| = 1, where acos and asin are most sensitive; |x| > 1 gives a negative radicand, so NaN, as libm. */
+JM_INLINE vd vacos(vd x) { return vatan2(vsqrt((1.0 - x) * (1.0 + x)), x); }
+JM_INLINE vd vasin(vd x) { return vatan2(x, vsqrt((1.0 - x) * (1.0 + x))); }
+JM_INLINE vd vatan(vd x) { return vatan2(x, VD(1.0)); }
+/* Natural logarithm, lane-parallel (the summaries take two per step): fdlibm's reduction x = 2^k m, m in
+   [sqrt(2)/2, sqrt(2)), and its minimax polynomial in s = f / (2 + f), f = m - 1; within 2 ulp of libm
+   (tests/test_prelude_math.py). Subnormals are scaled by 2^54 first; log(1) = 0 exactly, log(+-0) = -inf,
+   log(x < 0) = NaN, log(inf) = inf, NaN stays NaN. */
+JM_INLINE vd vlog(vd x) {
+  const double ln2_hi = 6.93147180369123816490e-01, ln2_lo = 1.90821492927058770002e-10;
+  const double lg1 = 6.666666666666735130e-01, lg2 = 3.999999999940941908e-01, lg3 = 2.857142874366239149e-01,
+               lg4 = 2.222219843214978396e-01, lg5 = 1.818357216161805012e-01, lg6 = 1.531383769920937332e-01,
+               lg7 = 1.479819860511658591e-01;
+  vl sub = x < 0x1p-1022;
+  vd xs = vsel(sub, x * 0x1p54, x);
+  vu bits = (vu)xs;  /* unsigned: x > 0 wherever the result is not replaced below */
+  vu hx = (bits >> 32) + (0x3ff00000 - 0x3fe6a09e);
+  /* k = (hx >> 20) - 1023 (- 54 for a subnormal) as a double, through the bits of 2^52 + (hx >> 20): no
+     int64 -> double conversion, which AVX2 lacks */
+  vd dk = ((vd)((hx >> 20) | 0x4330000000000000) - 0x1p52) - 1023.0 - vsel(sub, VD(54.0), VD(0.0));
+  vu mb = (((hx & 0x000fffff) + 0x3fe6a09e) << 32) | (bits & 0xffffffff);
+  vd f = (vd)mb - 1.0;
+  vd hfsq = 0.5 * f * f, s = f / (2.0 + f), z = s * s, w = z * z;
+  vd t1 = w * (lg2 + w * (lg4 + w * lg6)), t2 = z * (lg1 + w * (lg3 + w * (lg5 + w * lg7)));
+  vd r = s * (hfsq + (t2 + t1)) + dk * ln2_lo - hfsq + f + dk * ln2_hi;
+  r = vsel(x == INFINITY, x, r);
+  r = vsel(x == 0.0, VD(-INFINITY), r);
+  return vsel((x < 0.0) | (x != x), VD(NAN), r);
 }
 
 static XLA_FFI_Error* jm_error(const XLA_FFI_Api* api, const char* msg) {
