@@ -191,6 +191,7 @@ def _steps_method(cf, kernels, summary, exact_model):
         return kernels[m](x, acc, step, form_args, dt, t_tail, n, n_intervals, reference=ref)
 
     steps.rows = tuple(kernels)
+    steps.kernels = kernels  # {rows: StepsKernel}
     return steps
 
 

@@ -55,6 +55,7 @@ import importlib.resources
 import math
 import os
 import platform
+import re
 import shutil
 import string
 import subprocess
@@ -210,8 +211,29 @@ def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     return block + _handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
 
 
+_READ_LINE = re.compile(r"^  const vd \w+ = in\[\d+\];$")
+
+
+def _block_ops(source: str, block: str) -> int:
+    """Arithmetic operators and vector-function calls in block function ``block`` of ``source`` (a cost proxy)."""
+    m = re.search(rf"^static void {block}\(const vd\* in, vd\* out\) \{{\n(.*?)^\}}\n", source, re.S | re.M)
+    if m is None:
+        raise ValueError(f"{block} not found in the generated source")
+    body = [ln for ln in m.group(1).splitlines() if not _READ_LINE.match(ln)]
+    return sum(len(re.findall(r"[-+*/]|\bv\w+\(", ln.partition("=")[2])) for ln in body)
+
+
+def time_lanes_pay(source: str, rhs: str) -> bool:
+    """Whether the single-rollout path of kernels/steps.c.in pays for the closed loop ``rhs`` of ``source``: it
+    trades BLK - 1 all-outputs calls per BLK steps for BLK xdot-only ones, a gain where the all-outputs block costs
+    more than about 4/3 of the xdot-only one. Judged by operation counts (1.45: a margin over 4/3). Measured
+    on one rollout: (nh,h) kinematic (ratio 1.9) 0.59 -> 0.54 us per step; (nh,nh) kinematic (1.2) 1.03 -> 1.06
+    with the path, so left out; the dynamic loops (1.5, 2.6) try it once and fall back (their blocks disagree)."""
+    return _block_ops(source, f"{rhs}_all_block") > 1.45 * _block_ops(source, f"{rhs}_first_block")
+
+
 def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, upd_in_shapes, upd_out_shapes,
-                 m_rows: int) -> str:  # fmt: skip
+                 m_rows: int, time_lanes: bool = False) -> str:  # fmt: skip
     """C source of ``{name}_ffi``: many RK4 steps per call with the summaries folded in after each step's first
     stage, over up to ``m_rows`` save intervals (``kernels/steps.c.in``), from the block functions of ``{rhs}``
     (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`kernel_source`, arguments (x, *args), outputs
@@ -220,7 +242,8 @@ def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, u
 
     The kernel's arguments are (x, acc leaves..., step, args leaves..., dt, t_tail, n, n_intervals); its results
     (x after the intervals, acc leaves..., xs (m_rows, n_x), taus (m_rows, n_tau)). ``info``'s first leaf must be
-    the applied torque.
+    the applied torque. ``time_lanes``: compile the single-rollout path that carries consecutive steps in the
+    lanes (:func:`time_lanes_pay`).
     """
     n_x = _size(rhs_in_shapes[0])
     n_args = sum(_size(sh) for sh in rhs_in_shapes[1:])
@@ -232,7 +255,8 @@ def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, u
         raise ValueError(f"{upd}: its arguments are not (acc, step, x, info, dt, t_tail) of {rhs}")
     n_tau = _size(rhs_out_shapes[1])
     block = _STEPS.substitute(name=name, n_x=n_x, n_acc=n_acc, n_args=n_args, n_rhs_out=n_rhs_out, n_info=n_info,
-                              tau_offset=n_x, n_tau=n_tau, m_rows=m_rows, rhs=rhs, upd=upd)  # fmt: skip
+                              tau_offset=n_x, n_tau=n_tau, m_rows=m_rows, rhs=rhs, upd=upd,
+                              time_lanes=int(time_lanes))  # fmt: skip
     in_shapes = [rhs_in_shapes[0], *acc_shapes, (), *rhs_in_shapes[1:], (), (), (), ()]
     out_shapes = [rhs_in_shapes[0], *acc_shapes, (m_rows, n_x), (m_rows, n_tau)]
     n_in = n_x + n_acc + 1 + n_args + 4

@@ -122,6 +122,15 @@ class StepsKernel:
     upd: ClosedForm
     target: str
     m_rows: int
+    name: str = ""  # the kernel's C name (its FFI symbol without "_ffi")
+
+    def lanes_disagree(self) -> bool:
+        """Whether the kernel's single-rollout path is off in this process: compiled without it
+        (:func:`jaxmm.fastpath.c.time_lanes_pay`) or its two blocks seen to disagree (kernels/steps.c.in)."""
+        import ctypes
+
+        lib = c._REGISTERED[self.target][1]
+        return bool(ctypes.c_int.in_dll(lib, f"{self.name}_lanes_disagree").value)
 
     def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference):
         """``n_intervals`` (<= m_rows, may be traced) save intervals of ``n`` (static) steps from ``x``.
@@ -172,12 +181,13 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
         raise c.BuildError(f"{rhs.name}/{upd.name}: no C kernel (an input or output is not float64 or int32)")
     names = {m: f"{rhs.name}__{upd.name}_steps{m}" for m in rows}
     source = rhs.c_source + upd.c_source
+    lanes = c.time_lanes_pay(rhs.c_source, rhs.name)
     for m, name in names.items():
         source += c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes,
-                                 upd.out_shapes, m)  # fmt: skip
+                                 upd.out_shapes, m, time_lanes=lanes)  # fmt: skip
     lib = c.build(source, f"{rhs.name}__{upd.name}", directory, cc, lanes_for(rhs, directory, cc))
     kinds = ("all", "first", "step") if rhs.has_step else ("all", "first")
     kern = Kernels(form=rhs, targets={v: c.register(lib, f"{rhs.name}_{v}_ffi") for v in kinds})
-    steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m)
+    steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name)
              for m, name in names.items()}  # fmt: skip
     return kern, steps

@@ -29,6 +29,14 @@ JM_INLINE vl vsel_l(vl m, vl a, vl b) { return (m & a) | (~m & b); }
 LANEWISE1(vsqrt, sqrt) LANEWISE1(vfloor, floor) LANEWISE1(vtrunc, trunc) LANEWISE1(vrint, nearbyint)
 LANEWISE1(vtan, tan) LANEWISE1(vexp, exp) LANEWISE1(vtanh, tanh) LANEWISE2(vpow, pow)
 
+/* Whether every lane of in[0:n] holds lane 0's bits (one rollout, copied into every lane of a block). */
+static inline int jm_same_lanes(const vd* in, int64_t n) {
+  for (int64_t i = 0; i < n; i++) {
+    vl v = (vl)in[i];
+    for (int l = 1; l < BLK; l++) if (v[l] != v[0]) return 0;
+  }
+  return 1;
+}
 JM_INLINE vd vfabs(vd x) { return (vd)((vl)x & ((vl){0} + INT64_MAX)); }
 JM_INLINE vl vsignbit(vd x) { return (vl)x < 0; }
 JM_INLINE vd vmax(vd a, vd b) { return vsel((a > b) | (a != a), a, b); }  /* NaN-propagating, as XLA */
