@@ -162,9 +162,11 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode, tmp_path)
         for f in dataclasses.fields(one.diagnostics):
             np.testing.assert_array_equal(getattr(one.diagnostics, f.name), getattr(batch.diagnostics, f.name)[i])
     disagree = [k.lanes_disagree() for k in kernels]  # per variant (1 and 64 save intervals per call)
+    carried = sum(k.lane_steps() for k in kernels)
     if not lanes:
-        assert all(disagree)  # compiled without the path
+        assert all(disagree) and carried == 0  # compiled without the path
     elif mode == "kinematic":
-        assert not any(disagree)  # the (nh,h) kinematic blocks agree: every step went through the lanes
+        # the (nh,h) kinematic blocks agree: every step of the three single rollouts went through the lanes
+        assert not any(disagree) and carried == 3 * sim.n_steps
     else:
         assert any(disagree)  # the dynamic blocks disagree somewhere: the mismatch and the redo ran

@@ -33,9 +33,15 @@ What is emitted, from the same SymPy expressions as the Python closed form
   state and accumulators kept in locals for the whole call, the decimated
   trajectory written once per save point. XLA's per-step loops (the summaries
   were about 24 small elementwise loops per step) and per-call costs vanish.
+  One rollout (a batch of 1) fills the lanes with consecutive steps instead of
+  copies where that pays (:func:`time_lanes_pay`), exact by a bit-for-bit check.
 
 sin, cos and atan2 are ports of :mod:`jaxmm.fastpath.fastmath` (same coefficients,
-same reduction; within a few ulp of libm), so they vectorise too. Compiled
+same reduction; within a few ulp of libm), so they vectorise too; log (fdlibm's
+polynomial) and acos, asin, atan (through atan2) have vector forms as well, and
+the flags' bit operations work on the mantissa (no int64 conversion, which AVX2
+lacks): the summaries and diagnostics call no libm function per lane
+(``kernels/prelude.h``, tests/test_prelude_math.py). Compiled
 with ``-O2 -march=native -fno-math-errno -fno-trapping-math
 -fassociative-math -fno-signed-zeros`` (see ``_FLAGS``: reassociation is
 measured and harmless) and no ``-ffinite-math-only``: NaN and infinity keep

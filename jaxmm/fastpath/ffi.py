@@ -132,6 +132,12 @@ class StepsKernel:
         lib = c._REGISTERED[self.target][1]
         return bool(ctypes.c_int.in_dll(lib, f"{self.name}_lanes_disagree").value)
 
+    def lane_steps(self) -> int:
+        """How many RK4 steps this process's calls took through the single-rollout path's lanes."""
+        import ctypes
+
+        return int(ctypes.c_int64.in_dll(c._REGISTERED[self.target][1], f"{self.name}_lane_steps").value)
+
     def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference):
         """``n_intervals`` (<= m_rows, may be traced) save intervals of ``n`` (static) steps from ``x``.
 
