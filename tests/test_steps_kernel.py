@@ -6,7 +6,6 @@ Both run the same generated right-hand side, so they must agree to rounding: sta
 """
 
 import dataclasses
-import shutil
 
 import jax
 import jax.numpy as jnp
@@ -136,23 +135,24 @@ def test_a_perturbed_rollout_runs_step_by_step():
     [("nhh", "kinematic"), ("nhh", "dynamic"), pytest.param("nhnh", "dynamic", marks=pytest.mark.slow),
      pytest.param("nhnh", "kinematic", marks=pytest.mark.slow)],
 )  # fmt: skip
-def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode, tmp_path):
+def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
     """A batch of 1 runs the kernel's single-rollout path (kernels/steps.c.in: the lanes carry consecutive steps,
     stage 1 from the xdot-only block, each checked against the all-outputs block; at the first mismatch the step
     is redone and the standard path takes over), a batch of 3 the standard one: equal bits in states, torques,
-    every summary and diagnostic. A private copy of the closed-form cache (sources only) gives a fresh kernel
-    library, whose flag "the blocks disagree" no earlier test has set: a loop whose blocks disagree (the dynamic
-    ones, in the last bits) goes through the mismatch and the redo here, which the flag then shows."""
-    cache = tmp_path / "cache"
-    shutil.copytree(SETTINGS.closed_form_dir, cache / "closed_form", ignore=shutil.ignore_patterns("*.so", "tmp*"))
-    settings = dataclasses.replace(SETTINGS, cache_dir=cache)
+    every summary and diagnostic. The kernel library is shared by the process, so a mismatch an earlier test met
+    is forgotten first (``retry_lanes``): a loop whose blocks disagree (the dynamic ones, in the last bits) goes
+    through the mismatch and the redo here, which its flag then shows; the count of steps the lanes carried shows
+    the path ran."""
     S = jaxmm.get_system(name)
     x0 = np.asarray(S.paper_state()) + np.random.default_rng(5).normal(0.0, 0.05, (3, S.n_x))
-    sim = jaxmm.Simulator(name, t_final=0.3, dt=1e-3, mode=mode, save_dt=3e-3, settings=settings)
-    field = sim.field(*sim.prepare(x0=x0[0])[:2])
-    kernels = list(field.steps.kernels.values())
+    sim = jaxmm.Simulator(name, t_final=0.3, dt=1e-3, mode=mode, save_dt=3e-3, settings=SETTINGS)
+    kernels = list(sim.field(*sim.prepare(x0=x0[0])[:2]).steps.kernels.values())
     lanes = C.time_lanes_pay(kernels[0].rhs.c_source, kernels[0].rhs.name)
-    singles = [sim.run(x0=x) for x in x0]  # first: no other call has met this library's blocks
+    for k in kernels:
+        k.retry_lanes()
+    before = sum(k.lane_steps() for k in kernels)
+    singles = [sim.run(x0=x) for x in x0]
+    carried = sum(k.lane_steps() for k in kernels) - before
     batch = sim.run(x0=x0)
     for i, one in enumerate(singles):
         np.testing.assert_array_equal(one.state, batch.state[i])
@@ -162,11 +162,10 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode, tmp_path)
         for f in dataclasses.fields(one.diagnostics):
             np.testing.assert_array_equal(getattr(one.diagnostics, f.name), getattr(batch.diagnostics, f.name)[i])
     disagree = [k.lanes_disagree() for k in kernels]  # per variant (1 and 64 save intervals per call)
-    carried = sum(k.lane_steps() for k in kernels)
     if not lanes:
         assert all(disagree) and carried == 0  # compiled without the path
     elif mode == "kinematic":
         # the (nh,h) kinematic blocks agree: every step of the three single rollouts went through the lanes
         assert not any(disagree) and carried == 3 * sim.n_steps
     else:
-        assert any(disagree)  # the dynamic blocks disagree somewhere: the mismatch and the redo ran
+        assert any(disagree) and carried < sim.n_steps  # they disagree early: the mismatch and the redo ran

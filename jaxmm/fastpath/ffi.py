@@ -132,6 +132,14 @@ class StepsKernel:
         lib = c._REGISTERED[self.target][1]
         return bool(ctypes.c_int.in_dll(lib, f"{self.name}_lanes_disagree").value)
 
+    def retry_lanes(self):
+        """Forget a mismatch seen, so that the next batch-1 call tries the lanes again (for tests: either path gives
+        the same bits). No effect on a kernel compiled without the path."""
+        import ctypes
+
+        if c.time_lanes_pay(self.rhs.c_source, self.rhs.name):
+            ctypes.c_int.in_dll(c._REGISTERED[self.target][1], f"{self.name}_lanes_disagree").value = 0
+
     def lane_steps(self) -> int:
         """How many RK4 steps this process's calls took through the single-rollout path's lanes."""
         import ctypes
