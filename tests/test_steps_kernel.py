@@ -169,3 +169,38 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
         assert not any(disagree) and carried == 3 * sim.n_steps
     else:
         assert any(disagree) and carried < sim.n_steps  # they disagree early: the mismatch and the redo ran
+
+
+@pytest.mark.slow  # two C builds at 8 lanes
+@pytest.mark.parametrize("name,mode", [("nhh", "kinematic"), ("nhh", "dynamic")])
+def test_eight_lane_kernels_agree_with_four_lane_ones(name, mode, monkeypatch):
+    """What an AVX-512 CPU may choose (c.lane_widths offers 4 and 8 there), built here: GCC lowers 8-double vectors
+    to pairs of AVX2 registers, so the code path is the same C. Batch 1 (the single-rollout path with 8 steps per
+    all-outputs call, or its fallback) equals its row of a batch of 9 (a full block and a padded one) bit for bit,
+    and both equal the 4-lane kernels' results to rounding."""
+    S = jaxmm.get_system(name)
+    x0 = np.asarray(S.paper_state()) + np.random.default_rng(6).normal(0.0, 0.05, (9, S.n_x))
+    kw = dict(t_final=0.2, dt=1e-3, mode=mode, save_dt=2e-3, settings=SETTINGS)
+    four = jaxmm.Simulator(name, **kw).run(x0=x0)
+    monkeypatch.setattr(C, "lane_widths", lambda flags=None: (8,))
+    sim = jaxmm.Simulator(name, **kw)
+    kernels = list(sim.field(*sim.prepare(x0=x0[0])[:2]).steps.kernels.values())
+    for k in kernels:
+        k.retry_lanes()
+    before = sum(k.lane_steps() for k in kernels)
+    one = sim.run(x0=x0[4])
+    carried = sum(k.lane_steps() for k in kernels) - before
+    eight = sim.run(x0=x0)
+    np.testing.assert_array_equal(one.state, eight.state[4])
+    np.testing.assert_array_equal(one.tau, eight.tau[4])
+    for key, v in one.summary.items():
+        np.testing.assert_array_equal(v, np.asarray(eight.summary[key])[4], err_msg=key)
+    assert _rel(eight.state, four.state) < 1e-12 and _rel(eight.tau, four.tau) < 1e-12
+    for key, v in eight.summary.items():
+        if np.issubdtype(np.asarray(v).dtype, np.integer):
+            np.testing.assert_array_equal(v, four.summary[key], err_msg=key)
+        else:
+            assert _rel(v, four.summary[key]) < 1e-12, key
+    # Either every step went through the lanes or the blocks were seen to disagree (then the standard path ran): at
+    # 8 lanes lowered to AVX2 even the (nh,h) kinematic blocks disagree in the last bits (measured), unlike at 4.
+    assert carried == sim.n_steps or any(k.lanes_disagree() for k in kernels)
