@@ -24,6 +24,33 @@ SETTINGS = Settings()  # the suite's one closed-form cache (see tests/test_fast.
 pytestmark = pytest.mark.skipif(C.probe(SETTINGS.closed_form_dir) is not None, reason="no working C compiler")
 
 
+def _assert_close(a, b):
+    """Two results of the same rollouts: states, torques and float metrics to 1e-12, integer codes exactly."""
+    assert _rel(a.state, b.state) < 1e-12 and _rel(a.tau, b.tau) < 1e-12
+    for key, v in a.summary.items():
+        if np.issubdtype(np.asarray(v).dtype, np.integer):
+            np.testing.assert_array_equal(v, b.summary[key], err_msg=key)
+        else:
+            assert _rel(v, b.summary[key]) < 1e-12, key
+
+
+def _assert_row_equal(one, batch, i):
+    """A batch-1 result equals row ``i`` of a batched one bit for bit: states, torques, every metric."""
+    np.testing.assert_array_equal(one.state, batch.state[i])
+    np.testing.assert_array_equal(one.tau, batch.tau[i])
+    for key, v in one.summary.items():
+        np.testing.assert_array_equal(v, np.asarray(batch.summary[key])[i], err_msg=key)
+
+
+def _lane_kernels(sim, x0):
+    """``sim``'s multi-step kernels for runs like ``x0``, each told to try the lanes again (``retry_lanes``: the
+    kernel library is shared by the process, and an earlier test may have met a mismatch)."""
+    kernels = list(sim.field(*sim.prepare(x0=x0)[:2]).steps.kernels.values())
+    for k in kernels:
+        k.retry_lanes()
+    return kernels
+
+
 def _compare(sim_kw, run_kw, name):
     fused = jaxmm.Simulator(name, settings=SETTINGS, **sim_kw)
     plain = jaxmm.Simulator(name, settings=SETTINGS, **sim_kw)
@@ -32,12 +59,7 @@ def _compare(sim_kw, run_kw, name):
     assert fused.field(*fused.prepare(**run_kw)[:2]).steps is not None  # the kernel ran
     b = _per_step(plain).run(**run_kw)
     assert plain.field(*plain.prepare(**run_kw)[:2]).steps is None
-    assert _rel(a.state, b.state) < 1e-12 and _rel(a.tau, b.tau) < 1e-12
-    for key, v in a.summary.items():
-        if np.issubdtype(np.asarray(v).dtype, np.integer):
-            np.testing.assert_array_equal(v, b.summary[key], err_msg=key)
-        else:
-            assert _rel(v, b.summary[key]) < 1e-12, key
+    _assert_close(a, b)
     for f in dataclasses.fields(a.diagnostics):
         np.testing.assert_array_equal(getattr(a.diagnostics, f.name), getattr(b.diagnostics, f.name), f.name)
     return a
@@ -146,19 +168,14 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
     S = jaxmm.get_system(name)
     x0 = np.asarray(S.paper_state()) + np.random.default_rng(5).normal(0.0, 0.05, (3, S.n_x))
     sim = jaxmm.Simulator(name, t_final=0.3, dt=1e-3, mode=mode, save_dt=3e-3, settings=SETTINGS)
-    kernels = list(sim.field(*sim.prepare(x0=x0[0])[:2]).steps.kernels.values())
+    kernels = _lane_kernels(sim, x0[0])
     lanes = C.time_lanes_pay(kernels[0].rhs.c_source, kernels[0].rhs.name)
-    for k in kernels:
-        k.retry_lanes()
     before = sum(k.lane_steps() for k in kernels)
     singles = [sim.run(x0=x) for x in x0]
     carried = sum(k.lane_steps() for k in kernels) - before
     batch = sim.run(x0=x0)
     for i, one in enumerate(singles):
-        np.testing.assert_array_equal(one.state, batch.state[i])
-        np.testing.assert_array_equal(one.tau, batch.tau[i])
-        for key, v in one.summary.items():
-            np.testing.assert_array_equal(v, np.asarray(batch.summary[key])[i], err_msg=key)
+        _assert_row_equal(one, batch, i)
         for f in dataclasses.fields(one.diagnostics):
             np.testing.assert_array_equal(getattr(one.diagnostics, f.name), getattr(batch.diagnostics, f.name)[i])
     disagree = [k.lanes_disagree() for k in kernels]  # per variant (1 and 64 save intervals per call)
@@ -184,23 +201,13 @@ def test_eight_lane_kernels_agree_with_four_lane_ones(name, mode, monkeypatch):
     four = jaxmm.Simulator(name, **kw).run(x0=x0)
     monkeypatch.setattr(C, "lane_widths", lambda flags=None: (8,))
     sim = jaxmm.Simulator(name, **kw)
-    kernels = list(sim.field(*sim.prepare(x0=x0[0])[:2]).steps.kernels.values())
-    for k in kernels:
-        k.retry_lanes()
+    kernels = _lane_kernels(sim, x0[0])
     before = sum(k.lane_steps() for k in kernels)
     one = sim.run(x0=x0[4])
     carried = sum(k.lane_steps() for k in kernels) - before
     eight = sim.run(x0=x0)
-    np.testing.assert_array_equal(one.state, eight.state[4])
-    np.testing.assert_array_equal(one.tau, eight.tau[4])
-    for key, v in one.summary.items():
-        np.testing.assert_array_equal(v, np.asarray(eight.summary[key])[4], err_msg=key)
-    assert _rel(eight.state, four.state) < 1e-12 and _rel(eight.tau, four.tau) < 1e-12
-    for key, v in eight.summary.items():
-        if np.issubdtype(np.asarray(v).dtype, np.integer):
-            np.testing.assert_array_equal(v, four.summary[key], err_msg=key)
-        else:
-            assert _rel(v, four.summary[key]) < 1e-12, key
+    _assert_row_equal(one, eight, 4)
+    _assert_close(eight, four)
     # Either every step went through the lanes or the blocks were seen to disagree (then the standard path ran): at
     # 8 lanes lowered to AVX2 even the (nh,h) kinematic blocks disagree in the last bits (measured), unlike at 4.
     assert carried == sim.n_steps or any(k.lanes_disagree() for k in kernels)

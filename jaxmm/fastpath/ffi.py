@@ -10,6 +10,7 @@ same function; C and JAX agree to rounding).
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 from pathlib import Path
 
@@ -123,28 +124,26 @@ class StepsKernel:
     target: str
     m_rows: int
     name: str = ""  # the kernel's C name (its FFI symbol without "_ffi")
+    time_lanes: bool = False  # compiled with the single-rollout path (jaxmm.fastpath.c.time_lanes_pay)
+
+    def _global(self, ctype, suffix: str):
+        """The kernel library's exported global ``{name}_{suffix}`` (kernels/steps.c.in)."""
+        return ctype.in_dll(c._REGISTERED[self.target][1], f"{self.name}_{suffix}")
 
     def lanes_disagree(self) -> bool:
-        """Whether the kernel's single-rollout path is off in this process: compiled without it
-        (:func:`jaxmm.fastpath.c.time_lanes_pay`) or its two blocks seen to disagree (kernels/steps.c.in)."""
-        import ctypes
-
-        lib = c._REGISTERED[self.target][1]
-        return bool(ctypes.c_int.in_dll(lib, f"{self.name}_lanes_disagree").value)
+        """Whether the kernel's single-rollout path is off in this process: compiled without it or its two blocks
+        seen to disagree (kernels/steps.c.in)."""
+        return bool(self._global(ctypes.c_int, "lanes_disagree").value)
 
     def retry_lanes(self):
         """Forget a mismatch seen, so that the next batch-1 call tries the lanes again (for tests: either path gives
         the same bits). No effect on a kernel compiled without the path."""
-        import ctypes
-
-        if c.time_lanes_pay(self.rhs.c_source, self.rhs.name):
-            ctypes.c_int.in_dll(c._REGISTERED[self.target][1], f"{self.name}_lanes_disagree").value = 0
+        if self.time_lanes:
+            self._global(ctypes.c_int, "lanes_disagree").value = 0
 
     def lane_steps(self) -> int:
         """How many RK4 steps this process's calls took through the single-rollout path's lanes."""
-        import ctypes
-
-        return int(ctypes.c_int64.in_dll(c._REGISTERED[self.target][1], f"{self.name}_lane_steps").value)
+        return int(self._global(ctypes.c_int64, "lane_steps").value)
 
     def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference):
         """``n_intervals`` (<= m_rows, may be traced) save intervals of ``n`` (static) steps from ``x``.
@@ -202,6 +201,7 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
     lib = c.build(source, f"{rhs.name}__{upd.name}", directory, cc, lanes_for(rhs, directory, cc))
     kinds = ("all", "first", "step") if rhs.has_step else ("all", "first")
     kern = Kernels(form=rhs, targets={v: c.register(lib, f"{rhs.name}_{v}_ffi") for v in kinds})
-    steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name)
+    steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name,
+                            time_lanes=lanes)
              for m, name in names.items()}  # fmt: skip
     return kern, steps
