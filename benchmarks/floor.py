@@ -88,13 +88,20 @@ def generated_c(system_name: str, mode: str) -> Generated:
         raise SystemExit(f"{system_name} {mode}: no C kernel")
     block = f"{cf.name}_first_block"  # xdot only (the "all" block adds torque, diagnostics, stiffness)
     m = re.search(rf"^static void {block}\(const vd\* in, vd\* out\) \{{\n.*?^\}}\n", cf.c_source, re.S | re.M)
-    if m is None:
+    # or the part of the two blocks' shared body (jaxmm.fastpath.c.pair_source) before the xdot-only call returns
+    shared = re.search(rf"^JM_ONE_BODY static void {cf.name}_eval\(const vd\* in, vd\* out, int all\) \{{\n(.*?)"
+                       rf"^  if \(!all\) return;\n", cf.c_source, re.S | re.M)  # fmt: skip
+    if shared is not None:
+        source = f"static void {block}(const vd* in, vd* out) {{\n{shared.group(1)}}}\n"
+    elif m is not None and "_eval(in, out" not in m.group(0):
+        source = m.group(0)
+    else:
         raise SystemExit(f"{system_name} {mode}: {block} not found in the generated C source")
     # exact model: the kernel's inputs are the leaves of (x, gains, nominal, task)
     vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
     assert len(vals) == sum(int(np.prod(s)) for s in cf.in_shapes), (len(vals), cf.in_shapes)
     init = jax.jit(jax.vmap(lambda x: S.initial_state(x, g, p, t, mode)))
-    return Generated(source=m.group(0), prelude=c.PRELUDE_HEADER, block=block, include_dirs=[jax.ffi.include_dir()],
+    return Generated(source=source, prelude=c.PRELUDE_HEADER, block=block, include_dirs=[jax.ffi.include_dir()],
                      n_x=int(x0.size), in_values=vals, start=lambda xs: np.asarray(init(jnp.asarray(xs))),
                      n_temporaries=cf.n_temporaries)  # fmt: skip
 

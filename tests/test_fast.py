@@ -248,6 +248,26 @@ def test_c_kernel_batch_layouts_equal_one_rollout_at_a_time():
 
 
 @needs_c
+@pytest.mark.parametrize(
+    "name,mode", [("nhh", "dynamic"), ("nhh", "kinematic"), pytest.param("nhnh", "dynamic", marks=pytest.mark.slow)]
+)
+def test_c_xdot_only_block_is_the_all_outputs_blocks_xdot_bit_for_bit(name, mode):
+    """Where the single-rollout path is compiled in (jaxmm.fastpath.c.time_lanes_pay), its stage 1 comes from the
+    xdot-only block and a batch's from the all-outputs block: they share one body (c.pair_source), so xdot agrees
+    in every bit at any state. Compiled as two functions they did not: 10 348 of 53 248 components differed in
+    the last bits for (nh,h) dynamic (benchmarks/kernel_cost.py, BENCHMARKS.md)."""
+    S_ = jaxmm.get_system(name)
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    cf = _form(S_, mode, (S_.paper_state(), (g, p, p, task)))
+    assert C.time_lanes_pay(cf.c_source, cf.name)
+    kern = build_kernels(cf, SETTINGS.closed_form_dir)
+    xs = np.asarray(S_.paper_state()) + np.random.default_rng(9).uniform(-0.5, 0.5, (512, S_.n_x))
+    every = jax.jit(jax.vmap(lambda x: kern(x, g, p, task)[0]))(xs)
+    alone = jax.jit(jax.vmap(lambda x: kern.first(x, g, p, task)))(xs)
+    np.testing.assert_array_equal(alone, every)
+
+
+@needs_c
 @pytest.mark.slow
 def test_c_kernel_derivatives_are_those_of_the_closed_form():
     S_, cf, kern, g, p, task = _nhnh_dynamic()

@@ -159,12 +159,10 @@ def test_a_perturbed_rollout_runs_step_by_step():
 )  # fmt: skip
 def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
     """A batch of 1 runs the kernel's single-rollout path (kernels/steps.c.in: the lanes carry consecutive steps,
-    stage 1 from the xdot-only block, each checked against the all-outputs block; at the first mismatch the step
-    is redone and the standard path takes over), a batch of 3 the standard one: equal bits in states, torques,
-    every summary and diagnostic. The kernel library is shared by the process, so a mismatch an earlier test met
-    is forgotten first (``retry_lanes``): a loop whose blocks disagree (the dynamic ones, in the last bits) goes
-    through the mismatch and the redo here, which its flag then shows; the count of steps the lanes carried shows
-    the path ran."""
+    stage 1 from the xdot-only block, each checked against the all-outputs block, which shares its body), a batch
+    of 3 the standard one: equal bits in states, torques, every summary and diagnostic. The kernel library is
+    shared by the process, so a mismatch an earlier test injected is forgotten first (``retry_lanes``); the count
+    of steps the lanes carried shows that the path ran for every step, the blocks agreeing throughout."""
     S = jaxmm.get_system(name)
     x0 = np.asarray(S.paper_state()) + np.random.default_rng(5).normal(0.0, 0.05, (3, S.n_x))
     sim = jaxmm.Simulator(name, t_final=0.3, dt=1e-3, mode=mode, save_dt=3e-3, settings=SETTINGS)
@@ -179,13 +177,35 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
         for f in dataclasses.fields(one.diagnostics):
             np.testing.assert_array_equal(getattr(one.diagnostics, f.name), getattr(batch.diagnostics, f.name)[i])
     disagree = [k.lanes_disagree() for k in kernels]  # per variant (1 and 64 save intervals per call)
-    if not lanes:
-        assert all(disagree) and carried == 0  # compiled without the path
-    elif mode == "kinematic":
-        # the (nh,h) kinematic blocks agree: every step of the three single rollouts went through the lanes
+    if lanes:
         assert not any(disagree) and carried == 3 * sim.n_steps
-    else:
-        assert any(disagree) and carried < sim.n_steps  # they disagree early: the mismatch and the redo ran
+    else:  # (nh,nh) kinematic: its all-outputs block costs too little over the xdot-only one for the path to pay
+        assert all(disagree) and carried == 0
+
+
+@pytest.mark.parametrize("after", [0, 5, 6])
+def test_a_mismatch_in_the_lanes_is_redone_on_the_standard_path(after):
+    """The single-rollout path's fallback, which agreeing blocks never take: a mismatch injected at the ``after``-th
+    step the lanes carry (0 and 5: the first of a group of 4, 6: inside one) makes the kernel redo that step from
+    its start as a standard step, finish on the standard path and not try the lanes again in this process; the
+    result still equals the batch's row bit for bit (a redo that did not restart from the step's start, or lost or
+    repeated a step's summary update, would not)."""
+    S = jaxmm.get_system("nhh")
+    x0 = np.asarray(S.paper_state()) + np.random.default_rng(7).normal(0.0, 0.05, (2, S.n_x))
+    sim = jaxmm.Simulator("nhh", t_final=0.05, dt=1e-3, mode="dynamic", save_dt=1e-2, settings=SETTINGS)
+    kernels = _lane_kernels(sim, x0[0])
+    for k in kernels:
+        k.inject_lane_fault(after)
+    before = sum(k.lane_steps() for k in kernels)
+    one = sim.run(x0=x0[1])
+    carried = sum(k.lane_steps() for k in kernels) - before
+    batch = sim.run(x0=x0)
+    _assert_row_equal(one, batch, 1)
+    assert carried == after  # the steps before the injected mismatch went through the lanes, none after
+    assert any(k.lanes_disagree() for k in kernels)
+    for k in kernels:
+        k.inject_lane_fault(None)
+        k.retry_lanes()
 
 
 @pytest.mark.slow  # two C builds at 8 lanes
@@ -208,6 +228,5 @@ def test_eight_lane_kernels_agree_with_four_lane_ones(name, mode, monkeypatch):
     eight = sim.run(x0=x0)
     _assert_row_equal(one, eight, 4)
     _assert_close(eight, four)
-    # Either every step went through the lanes or the blocks were seen to disagree (then the standard path ran): at
-    # 8 lanes lowered to AVX2 even the (nh,h) kinematic blocks disagree in the last bits (measured), unlike at 4.
-    assert carried == sim.n_steps or any(k.lanes_disagree() for k in kernels)
+    # The blocks share one body at 8 lanes too: every step went through the lanes
+    assert carried == sim.n_steps and not any(k.lanes_disagree() for k in kernels)

@@ -15,7 +15,9 @@ What is emitted, from the same SymPy expressions as the Python closed form
   (``vd``: BLK doubles; ``vl``: a lane mask), one statement per temporary of
   :func:`jaxmm.fastpath.emit.schedule`. Explicit vectors, because gcc 12's
   auto-vectoriser gave up on the same code written as a loop over lanes
-  (mixed mask precisions after if-conversion), leaving it scalar;
+  (mixed mask precisions after if-conversion), leaving it scalar. A closed
+  form's all-outputs and first-output blocks share one body
+  (:func:`pair_source`), so that both compute the first output alike, bit for bit;
 - an XLA FFI handler (the C API of ``xla/ffi/api/c_api.h``; no C++): it
   gathers ``BLK`` rollouts' inputs (an unbatched argument, e.g. shared gains,
   is read with stride 0 and broadcast into its vector once per call), calls
@@ -34,7 +36,8 @@ What is emitted, from the same SymPy expressions as the Python closed form
   trajectory written once per save point. XLA's per-step loops (the summaries
   were about 24 small elementwise loops per step) and per-call costs vanish.
   One rollout (a batch of 1) fills the lanes with consecutive steps instead of
-  copies where that pays (:func:`time_lanes_pay`), exact by a bit-for-bit check.
+  copies where that pays (:func:`time_lanes_pay`): exact, as the two blocks
+  agree by construction (and a bit-for-bit check guards it).
 
 sin, cos and atan2 are ports of :mod:`jaxmm.fastpath.fastmath` (same coefficients,
 same reduction; within a few ulp of libm), so they vectorise too; log (fdlibm's
@@ -75,8 +78,10 @@ from . import emit
 from . import symbolic as S
 
 BLK = 4  # default rollouts per block (one AVX2 float64 vector); lane_widths() picks per CPU
-# Bump when kernel_source's output changes (the block functions and handlers are cached with the Python source).
-C_VERSION = 6  # (the prelude is not part of it: it is prepended at build time, keyed there)
+# Bump when what kernel_source or pair_source emits changes (the block functions and handlers are cached with the
+# Python source); 7-11 were local experiments. (The prelude is not part of it: it is prepended at build time, keyed
+# there.)
+C_VERSION = 12
 
 
 def _kernel_file(name: str) -> str:
@@ -190,6 +195,22 @@ def _handler(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     )  # fmt: skip
 
 
+def _statements(pr, outputs, first_out: int, prefix: str) -> list[str]:
+    """The temporaries (of :func:`jaxmm.fastpath.emit.schedule`, named ``{prefix}k``) and the stores
+    ``out[first_out + k]`` of ``outputs``, printed by ``pr``."""
+    decl = lambda e: "vl" if is_bool(e) else "vd"  # noqa: E731
+    lines = [f"  const {decl(e)} {tmp} = {text};" for tmp, text, e in emit.schedule(outputs, pr, prefix)]
+    return lines + [f"  out[{first_out + k}] = {pr(e)};" for k, e in enumerate(outputs)]
+
+
+_OP = re.compile(r"[-+*/]|\bv\w+\(")
+
+
+def _ops(lines) -> int:
+    """Arithmetic operators and vector-function calls on the right of the statements (a cost proxy)."""
+    return sum(len(_OP.findall(ln.partition("=")[2])) for ln in lines)
+
+
 def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, in_shapes, out_shapes) -> str:
     """C source of the block function and the FFI handler ``{name}_ffi`` (see the module docstring);
     :func:`build` compiles one or more of these after :data:`PRELUDE_HEADER`.
@@ -197,18 +218,58 @@ def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list
     ``outputs`` are the flat output expressions, in the order of ``out_shapes`` (each leaf row-major).
     """
     pr = CPrinter({s: n for s, n in zip(arg_syms, arg_names, strict=True)})
-    lines = [f"static void {name}_block(const vd* in, vd* out) {{"]
-    lines += [f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)]
-    lines += [f"  const {'vl' if is_bool(e) else 'vd'} {tmp} = {text};" for tmp, text, e in emit.schedule(outputs, pr)]
-    lines += [f"  out[{k}] = {pr(e)};" for k, e in enumerate(outputs)]
-    lines.append("}")
+    lines = _block(f"{name}_block", arg_names, _statements(pr, outputs, 0, "t"))
     return "\n".join(lines) + "\n" + _handler(name, len(arg_syms), len(outputs), in_shapes, out_shapes)
+
+
+def _block(name: str, arg_names: list[str], body: list[str]) -> list[str]:
+    return [f"static void {name}(const vd* in, vd* out) {{", *[f"  const vd {n} = in[{i}];" for i, n in
+            enumerate(arg_names)], *body, "}"]  # fmt: skip
+
+
+LANES_PAY = 1.45  # see time_lanes_pay
+
+
+def pair_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, n_first: int, in_shapes,
+                out_shapes) -> str:  # fmt: skip
+    """C source of a closed form's two block functions and their FFI handlers: ``{name}_all`` (every output) and
+    ``{name}_first`` (the first ``n_first``: the first output leaf, ``out_shapes[0]``).
+
+    Where the single-rollout path of kernels/steps.c.in pays (:func:`time_lanes_pay`) the two share one body,
+    ``{name}_eval``: the first outputs, then ``if (!all) return;``, then the rest, printed from the inputs anew
+    (temporaries ``u``: no value of the source lives across the return; the compiler merges what the two parts
+    share). Why: that path takes RK4's stage 1 from the xdot-only call where a batch takes it from the
+    all-outputs call, and two separately compiled blocks need not agree in the last bits (GCC reassociates and
+    contracts an expression differently when other outputs share its parts: about a fifth of xdot's components
+    differed in the dynamic loops); one body executes the same instructions up to the return. It costs the
+    xdot-only call a few per cent (the values the rest shares stay live up to the return; an earlier form that
+    reused the first part's temporaries after it was slower still) and saves stage 1 of one rollout much more
+    (measured, BENCHMARKS.md). ``JM_ONE_BODY`` (prelude) stops GCC cloning ``{name}_eval`` per constant argument.
+    Elsewhere: two separate blocks of :func:`kernel_source`. A comment records the operation counts
+    time_lanes_pay weighs: the xdot-only block's and every output's as one block.
+    """
+    names = {s: n for s, n in zip(arg_syms, arg_names, strict=True)}
+    head = _statements(CPrinter(dict(names)), outputs[:n_first], 0, "t")
+    every = _statements(CPrinter(dict(names)), outputs, 0, "t")
+    n_head, n_all = _ops(head), _ops(every)
+    lines = [f"/* {name}: operations: first {n_head}, all {n_all} */"]
+    if n_all > LANES_PAY * n_head:
+        tail = _statements(CPrinter(dict(names)), outputs[n_first:], n_first, "u")
+        lines += [f"JM_ONE_BODY static void {name}_eval(const vd* in, vd* out, int all) {{"]
+        lines += [f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)]
+        lines += [*head, "  if (!all) return;", *tail, "}"]
+        lines.append(f"static void {name}_all_block(const vd* in, vd* out) {{ {name}_eval(in, out, 1); }}")
+        lines.append(f"static void {name}_first_block(const vd* in, vd* out) {{ {name}_eval(in, out, 0); }}")
+    else:
+        lines += [*_block(f"{name}_all_block", arg_names, every), *_block(f"{name}_first_block", arg_names, head)]
+    return ("\n".join(lines) + "\n" + _handler(f"{name}_all", len(arg_syms), len(outputs), in_shapes, out_shapes)
+            + _handler(f"{name}_first", len(arg_syms), n_first, in_shapes, out_shapes[:1]))  # fmt: skip
 
 
 def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     """C source of ``{name}_step_ffi``: one RK4 step in one call, from the block functions of
     ``{name}_all`` (every output) and ``{name}_first`` (the first output leaf, the rate of the first
-    argument leaf; both of :func:`kernel_source`). Its arguments are those of ``{name}_all`` and a
+    argument leaf; both of :func:`pair_source`). Its arguments are those of ``{name}_all`` and a
     scalar dt last; its results those of ``{name}_all``, the first leaf replaced by the stepped state.
     Saves three calls, their gathers and scatters and XLA's three stage updates per step.
     """
@@ -217,32 +278,24 @@ def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     return block + _handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
 
 
-_READ_LINE = re.compile(r"^  const vd \w+ = in\[\d+\];$")
-
-
-def _block_ops(source: str, block: str) -> int:
-    """Arithmetic operators and vector-function calls in block function ``block`` of ``source`` (a cost proxy)."""
-    m = re.search(rf"^static void {block}\(const vd\* in, vd\* out\) \{{\n(.*?)^\}}\n", source, re.S | re.M)
-    if m is None:
-        raise ValueError(f"{block} not found in the generated source")
-    body = [ln for ln in m.group(1).splitlines() if not _READ_LINE.match(ln)]
-    return sum(len(re.findall(r"[-+*/]|\bv\w+\(", ln.partition("=")[2])) for ln in body)
-
-
 def time_lanes_pay(source: str, rhs: str) -> bool:
-    """Whether the single-rollout path of kernels/steps.c.in pays for the closed loop ``rhs`` of ``source``: it
-    trades BLK - 1 all-outputs calls per BLK steps for BLK xdot-only ones, a gain where the all-outputs block costs
-    more than about 4/3 of the xdot-only one. Judged by operation counts (1.45: a margin over 4/3). Measured
-    on one rollout: (nh,h) kinematic (ratio 1.9) 0.59 -> 0.54 us per step; (nh,nh) kinematic (1.2) 1.03 -> 1.06
-    with the path, so left out; the dynamic loops (1.5, 2.6) try it once and fall back (their blocks disagree)."""
-    return _block_ops(source, f"{rhs}_all_block") > 1.45 * _block_ops(source, f"{rhs}_first_block")
+    """Whether the single-rollout path of kernels/steps.c.in pays for the closed loop ``rhs`` of ``source`` (of
+    :func:`pair_source`, which then gives its two blocks one body): it trades BLK - 1 all-outputs
+    calls per BLK steps for BLK xdot-only ones, a gain where the all-outputs block costs more than about 4/3 of
+    the xdot-only one. Judged by operation counts (LANES_PAY = 1.45: a margin over 4/3). Measured on one rollout:
+    (nh,h) kinematic (ratio 1.9) 0.59 -> 0.54 us per step; (nh,nh) kinematic (1.2) 1.03 -> 1.06 with the path, so
+    left out; the dynamic loops (2.6 (nh,h), 1.5 (nh,nh)) since their blocks share a body: BENCHMARKS.md."""
+    m = re.search(rf"^/\* {re.escape(rhs)}: operations: first (\d+), all (\d+) \*/$", source, re.M)
+    if m is None:
+        raise ValueError(f"{rhs}: no operation counts in the generated source (not of pair_source?)")
+    return int(m.group(2)) > LANES_PAY * int(m.group(1))
 
 
 def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, upd_in_shapes, upd_out_shapes,
                  m_rows: int, time_lanes: bool = False) -> str:  # fmt: skip
     """C source of ``{name}_ffi``: many RK4 steps per call with the summaries folded in after each step's first
     stage, over up to ``m_rows`` save intervals (``kernels/steps.c.in``), from the block functions of ``{rhs}``
-    (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`kernel_source`, arguments (x, *args), outputs
+    (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`pair_source`, arguments (x, *args), outputs
     (xdot, info leaves...)) and ``{upd}`` (the summaries' update: arguments (acc leaves..., step, x, info
     leaves..., dt, t_tail), outputs the acc leaves).
 

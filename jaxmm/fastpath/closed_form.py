@@ -176,10 +176,7 @@ def closed_form(fn, *example_args, name: str = "f", cache_dir: Path | None = Non
             n_first = int(np.prod(out_leaves[0].shape))  # c_ok: there is an output
             out_shapes = [tuple(o.shape) for o in out_leaves]
             try:
-                c_source = "".join(
-                    c.kernel_source(f"{name}_{v}", syms, arg_names, outs_v, in_shapes, shapes_v)
-                    for v, outs_v, shapes_v in (("all", flat, out_shapes), ("first", flat[:n_first], out_shapes[:1]))
-                )  # fmt: skip
+                c_source = c.pair_source(name, syms, arg_names, flat, n_first, in_shapes, out_shapes)
                 if in_shapes and in_shapes[0] == out_shapes[0]:  # a rate of the state: a fused RK4 step too
                     c_source += c.step_source(name, len(syms), len(flat), in_shapes, out_shapes)
             except symbolic.Unsupported:  # a function the C printer lacks: the Python closed form still stands

@@ -129,8 +129,9 @@ def _use_counts(outputs) -> dict:
     return counts
 
 
-def schedule(outputs, pr):
-    """Yield ``(name, text, expression)`` for each temporary, children before parents, and register it in ``pr.names``.
+def schedule(outputs, pr, prefix: str = "t"):
+    """Yield ``(name, text, expression)`` for each temporary (named ``{prefix}0``, ``{prefix}1``, ...), children
+    before parents, and register it in ``pr.names``.
 
     Common subexpressions are found on SymPy's hash-consed expression DAG:
     every compound node referenced more than once becomes a temporary (and
@@ -157,7 +158,7 @@ def schedule(outputs, pr):
     for e in order:
         text = pr(e)
         if counts.get(e, 0) > 1 or len(text) > 400:
-            tmp = f"t{n_temps}"
+            tmp = f"{prefix}{n_temps}"
             n_temps += 1
             yield tmp, text, e
             pr.names[e] = tmp

@@ -132,7 +132,7 @@ class StepsKernel:
 
     def lanes_disagree(self) -> bool:
         """Whether the kernel's single-rollout path is off in this process: compiled without it or its two blocks
-        seen to disagree (kernels/steps.c.in)."""
+        seen to disagree (kernels/steps.c.in; they share one body, so only :meth:`inject_lane_fault` makes them)."""
         return bool(self._global(ctypes.c_int, "lanes_disagree").value)
 
     def retry_lanes(self):
@@ -140,6 +140,11 @@ class StepsKernel:
         the same bits). No effect on a kernel compiled without the path."""
         if self.time_lanes:
             self._global(ctypes.c_int, "lanes_disagree").value = 0
+
+    def inject_lane_fault(self, after: int | None):
+        """For tests: the single-rollout path's bit check fails at the step it would carry ``after`` steps from
+        now (0: the next), as if the two blocks disagreed there, so that the redo path runs; None: never."""
+        self._global(ctypes.c_int64, "lanes_fault_at").value = -1 if after is None else self.lane_steps() + int(after)
 
     def lane_steps(self) -> int:
         """How many RK4 steps this process's calls took through the single-rollout path's lanes."""

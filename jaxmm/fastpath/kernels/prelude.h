@@ -9,6 +9,14 @@
 /* Always inlined: gcc -O2 otherwise keeps vsincos out of line, so sin(x) and cos(x) of one x cost two calls
    and two reductions instead of sharing one (measured: 22 calls in the (nh,h) kernels). */
 #define JM_INLINE static inline __attribute__((always_inline))
+/* One compiled body for a function called with different constant arguments: GCC would otherwise inline it or
+   clone it per argument (IPA-CP) and compile each copy apart, which the two blocks of
+   jaxmm.fastpath.c.pair_source must not be (clang has no noclone; the single-rollout path checks anyway). */
+#if defined(__clang__)
+#define JM_ONE_BODY __attribute__((noinline))
+#else
+#define JM_ONE_BODY __attribute__((noinline, noclone))
+#endif
 
 typedef double vd __attribute__((vector_size(8 * BLK)));
 typedef int64_t vl __attribute__((vector_size(8 * BLK)));

@@ -1,0 +1,165 @@
+"""Cost of the multi-step C kernel alone, without XLA: one rollout and one block of distinct rollouts.
+
+    .venv/bin/python benchmarks/steps_cost.py [--systems nhh,nhnh] [--modes dynamic,kinematic] [--rounds 12]
+        [--compare-tree PATH]
+
+A tiny smoke run: ``benchmarks/steps_cost.py --systems nhh --modes kinematic --rounds 1``.
+
+For each configuration: derive the closed loop and the summaries' update as ``Simulator()`` does (paper gains,
+parameters and paths; exact model; :func:`jaxmm.fields.closed_form_of`, :func:`jaxmm.fields.summary_update_form`),
+generate the multi-step kernel (:func:`jaxmm.fastpath.c.steps_source`, 64 save intervals per call, the
+single-rollout path where :func:`jaxmm.fastpath.c.time_lanes_pay` says it pays) and append a ``main`` that calls
+it 32 times for 64 intervals of 10 steps at dt = 1e-3 (20 480 RK4 steps from the paper start, the state carried
+from call to call), best of 7, compiled with the kernels' own flags (``-shared -fPIC`` dropped). Two programs:
+``one``, one rollout in every lane (a batch of 1 as the handler pads it), and ``block``, BLK rollouts that differ
+in the last digits (the standard path, as in a large batch). Reported: us per RK4 step of the whole block.
+
+The programs run ``--rounds`` times, round robin (host noise hits all alike): min and median. ``--compare-tree
+PATH``: build the same programs from the jaxmm source tree at PATH too (another commit, e.g. from ``git worktree
+add /tmp/old <commit>``; it is imported with ``PYTHONPATH=PATH``, so it must have the same
+``fields``/``fastpath.c`` entry points) and interleave them with this tree's; the ratio of the minima is the A/B.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import string
+import subprocess
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(__file__))
+import floor  # noqa: E402  (its C literal for a float64 input)
+
+MAIN = r"""
+#include <stdio.h>
+#include <time.h>
+static double now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+static const double base[$NB] = {$BASE};
+int main(void) {
+  enum { NX = $NX, NACC = $NACC, NARGS = $NARGS, M = 64, NIN = NX + NACC + 1 + NARGS + 4,
+         NOUT = NX + NACC + M * (NX + $NTAU) };
+  static vd in[NIN], out[NOUT];
+  double best = 1e30;
+  for (int r = 0; r < 7; r++) {
+    for (int i = 0; i < NX; i++)
+      for (int l = 0; l < BLK; l++) in[i][l] = base[i] * (1.0 + $DISTINCT * 1e-9 * l);
+    for (int i = 0; i < NACC; i++) in[NX + i] = VD(0.0);
+    in[NX + NACC] = VD(0.0);
+    for (int i = 0; i < NARGS; i++) in[NX + NACC + 1 + i] = VD(base[NX + i]);
+    in[NIN - 4] = VD(1e-3); in[NIN - 3] = VD(10.0); in[NIN - 2] = VD(10.0); in[NIN - 1] = VD(64.0);
+    double t0 = now();
+    for (int call = 0; call < 32; call++) {
+      ${NAME}_block(in, out);
+      memcpy(in, out, sizeof(vd) * (NX + NACC));
+      in[NX + NACC] = VD(640.0 * (call + 1));
+    }
+    double t = now() - t0;
+    if (t < best) best = t;
+  }
+  printf("%.4f %g\n", best / (32 * 640) * 1e6, out[0][0]);
+  return 0;
+}
+"""
+
+
+def build(configs, directory):
+    """Compile the ``one`` and ``block`` programs of each (system, mode) into ``directory``; returns their paths."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxmm
+    from jaxmm import fields
+    from jaxmm import summaries as summ
+    from jaxmm.fastpath import c
+
+    settings = jaxmm.Settings.from_env()
+    cc = c.compiler(settings.cc)
+    if cc is None:
+        raise SystemExit("no C compiler (set JAXMM_CC or CC)")
+    flags = [f for f in c._FLAGS if f not in ("-fPIC", "-shared")]
+    exes = {}
+    for system_name, mode in configs:
+        S = jaxmm.get_system(system_name)
+        g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
+        x0 = jnp.asarray(S.initial_state(jnp.asarray(S.paper_state()), g, p, t, mode))
+        cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
+                                   example=(x0, (g, p, p, t)), settings=settings)  # fmt: skip
+        info = jax.eval_shape(lambda *a, cf=cf: cf(*a), x0, g, p, t)[1]
+        upd = fields.summary_update_form(int(x0.size), info, (summ.SummaryConfig(), 1e-6, 0.0), settings)
+        lanes = c.time_lanes_pay(cf.c_source, cf.name)
+        kernel = c.steps_source("K", cf.name, upd.name, cf.in_shapes, cf.out_shapes, upd.in_shapes, upd.out_shapes,
+                                64, time_lanes=lanes)  # fmt: skip
+        src = cf.c_source + upd.c_source + kernel
+        vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
+        n_acc = sum(int(np.prod(s)) for s in upd.out_shapes)
+        for kind, distinct in (("one", 0), ("block", 1)):
+            main = string.Template(MAIN).substitute(
+                NB=len(vals), BASE=", ".join(map(floor._c_double, vals)), NX=x0.size, NACC=n_acc,
+                NARGS=len(vals) - x0.size, NTAU=int(info.tau.shape[0]), NAME="K", DISTINCT=distinct,
+            )  # fmt: skip
+            exe = os.path.join(directory, f"{system_name}_{mode}_{kind}")
+            with open(exe + ".c", "w") as f:
+                f.write(c.PRELUDE_HEADER + src + main)
+            subprocess.run([*cc.split(), *flags, f"-I{jax.ffi.include_dir()}", exe + ".c", "-o", exe, "-lm"],
+                           check=True)  # fmt: skip
+            exes[f"{system_name} {mode} {kind}"] = exe
+    return exes
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--systems", default="nhh,nhnh")
+    ap.add_argument("--modes", default="dynamic,kinematic")
+    ap.add_argument("--rounds", type=int, default=12)
+    ap.add_argument("--compare-tree", help="another jaxmm source tree to build the same programs from")
+    ap.add_argument("--build-only", help=argparse.SUPPRESS)  # internal: build into this folder, print the paths
+    a = ap.parse_args()
+    configs = [(s, m) for s in a.systems.split(",") for m in a.modes.split(",")]
+    if a.build_only:
+        print(json.dumps(build(configs, a.build_only)))
+        return
+    with tempfile.TemporaryDirectory() as d:
+        trees = {"this": build(configs, d)}
+        if a.compare_tree:
+            other = os.path.join(d, "other")
+            os.makedirs(other)
+            env = dict(os.environ, PYTHONPATH=os.path.abspath(a.compare_tree))
+            out = subprocess.run([sys.executable, __file__, "--systems", a.systems, "--modes", a.modes,
+                                  "--build-only", other], env=env, cwd=a.compare_tree, check=True,
+                                 capture_output=True, text=True).stdout  # fmt: skip
+            trees["other"] = json.loads(out.strip().splitlines()[-1])
+        times = {(t, k): [] for t in trees for k in trees["this"]}
+        for r in range(a.rounds):
+            for k in trees["this"]:
+                for t in trees if r % 2 == 0 else list(trees)[::-1]:
+                    run = subprocess.run([trees[t][k]], check=True, capture_output=True, text=True)
+                    times[(t, k)].append(float(run.stdout.split()[0]))
+    print(f"multi-step C kernel alone, us per RK4 step of one block (BLK rollouts), {a.rounds} rounds; "
+          f"load {os.getloadavg()[0]:.1f}", file=sys.stderr)  # fmt: skip
+    head = "| system | mode | rollouts | this: min (median) |"
+    if a.compare_tree:
+        head += f" {a.compare_tree}: min (median) | this / other (minima) |"
+    print(head + "\n|" + "---|" * (head.count("|") - 1))
+    for k in trees["this"]:
+        row = f"| {k.replace(' ', ' | ')} |"
+        for t in trees:
+            v = times[(t, k)]
+            row += f" {min(v):.4f} ({statistics.median(v):.4f}) |"
+        if a.compare_tree:
+            row += f" {min(times[('this', k)]) / min(times[('other', k)]):.3f} |"
+        print(row, flush=True)
+
+
+if __name__ == "__main__":
+    main()
