@@ -43,10 +43,11 @@ def _assert_row_equal(one, batch, i):
 
 
 def _lane_kernels(sim, x0):
-    """``sim``'s multi-step kernels for runs like ``x0``, each told to try the lanes again (``retry_lanes``: the
-    kernel library is shared by the process, and an earlier test may have met a mismatch)."""
+    """``sim``'s multi-step kernels for runs like ``x0``, each told to try the lanes again, without an injected
+    mismatch (the kernel library is shared by the process, and an earlier test may have met or injected one)."""
     kernels = list(sim.field(*sim.prepare(x0=x0)[:2]).steps.kernels.values())
     for k in kernels:
+        k.inject_lane_fault(None)
         k.retry_lanes()
     return kernels
 
@@ -183,29 +184,29 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
         assert all(disagree) and carried == 0
 
 
-@pytest.mark.parametrize("after", [0, 5, 6])
+@pytest.mark.parametrize("after", [0, 4, 6, 9])
 def test_a_mismatch_in_the_lanes_is_redone_on_the_standard_path(after):
     """The single-rollout path's fallback, which agreeing blocks never take: a mismatch injected at the ``after``-th
-    step the lanes carry (0 and 5: the first of a group of 4, 6: inside one) makes the kernel redo that step from
-    its start as a standard step, finish on the standard path and not try the lanes again in this process; the
-    result still equals the batch's row bit for bit (a redo that did not restart from the step's start, or lost or
-    repeated a step's summary update, would not)."""
+    step the lanes carry (save intervals of 10 steps, carried in groups of 4, 4 and 2: 0 and 4 start a group, 6
+    is inside one, 9 ends an interval's short group) makes the kernel redo that step from its start as a standard
+    step, finish on the standard path and not try the lanes again in this process; the result still equals the
+    batch's row bit for bit (a redo that did not restart from the step's start, or lost or repeated a step's
+    summary update, would not)."""
     S = jaxmm.get_system("nhh")
     x0 = np.asarray(S.paper_state()) + np.random.default_rng(7).normal(0.0, 0.05, (2, S.n_x))
     sim = jaxmm.Simulator("nhh", t_final=0.05, dt=1e-3, mode="dynamic", save_dt=1e-2, settings=SETTINGS)
     kernels = _lane_kernels(sim, x0[0])
-    for k in kernels:
-        k.inject_lane_fault(after)
-    before = sum(k.lane_steps() for k in kernels)
-    one = sim.run(x0=x0[1])
-    carried = sum(k.lane_steps() for k in kernels) - before
-    batch = sim.run(x0=x0)
-    _assert_row_equal(one, batch, 1)
+    try:
+        for k in kernels:
+            k.inject_lane_fault(after)
+        before = sum(k.lane_steps() for k in kernels)
+        one = sim.run(x0=x0[1])
+        carried = sum(k.lane_steps() for k in kernels) - before
+        assert any(k.lanes_disagree() for k in kernels)
+    finally:
+        _lane_kernels(sim, x0[0])  # no fault left behind for later tests
     assert carried == after  # the steps before the injected mismatch went through the lanes, none after
-    assert any(k.lanes_disagree() for k in kernels)
-    for k in kernels:
-        k.inject_lane_fault(None)
-        k.retry_lanes()
+    _assert_row_equal(one, sim.run(x0=x0), 1)
 
 
 @pytest.mark.slow  # two C builds at 8 lanes
