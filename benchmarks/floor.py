@@ -67,9 +67,34 @@ class Generated(NamedTuple):
     n_temporaries: int
 
 
-def generated_c(system_name: str, mode: str) -> Generated:
-    """The adapter: every use of jaxmm's internals (closed form, C printer, prelude) is here, so that a
-    change to the generated path's API is fixed in one place."""
+# A C clock for the benchmarks' programs (floor, kernel_cost, steps_cost): the headers and now() in seconds.
+C_CLOCK = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+static double now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+"""
+
+
+class PaperLoop(NamedTuple):
+    """A closed loop at the paper's values, as ``Simulator()`` derives it by default (exact model, christoffel
+    Coriolis factorisation, correction on)."""
+
+    system: object
+    x0: object  # the paper start (jax array), or the state a rollout starts from (``initial=True``)
+    args: tuple  # (gains, nominal, task): the exact model's arguments after the state
+    form: object  # jaxmm.fastpath.ClosedForm
+    in_values: np.ndarray  # every input at those values: the state, then the leaves of args
+    settings: object  # jaxmm.Settings.from_env()
+
+
+def paper_loop(system_name: str, mode: str, initial: bool = False) -> PaperLoop:
+    """The adapter's one place that derives a loop (:func:`jaxmm.fields.closed_form_of`)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -77,13 +102,31 @@ def generated_c(system_name: str, mode: str) -> Generated:
 
     import jaxmm
     from jaxmm import fields
-    from jaxmm.fastpath import c
 
+    settings = jaxmm.Settings.from_env()
     S = jaxmm.get_system(system_name)
     g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
     x0 = jnp.asarray(S.paper_state())
+    if initial:
+        x0 = jnp.asarray(S.initial_state(x0, g, p, t, mode))
     cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                               example=(x0, (g, p, p, t)), settings=jaxmm.Settings.from_env())  # fmt: skip
+                               example=(x0, (g, p, p, t)), settings=settings)  # fmt: skip
+    # exact model: the kernel's inputs are the leaves of (x, gains, nominal, task)
+    vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
+    assert len(vals) == sum(int(np.prod(s)) for s in cf.in_shapes), (len(vals), cf.in_shapes)
+    return PaperLoop(system=S, x0=x0, args=(g, p, t), form=cf, in_values=vals, settings=settings)
+
+
+def generated_c(system_name: str, mode: str) -> Generated:
+    """The adapter: every use of jaxmm's internals (closed form, C printer, prelude) is here, so that a
+    change to the generated path's API is fixed in one place."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxmm.fastpath import c
+
+    loop = paper_loop(system_name, mode)
+    S, x0, (g, p, t), cf, vals = loop.system, loop.x0, loop.args, loop.form, loop.in_values
     if cf.c_source is None:
         raise SystemExit(f"{system_name} {mode}: no C kernel")
     block = f"{cf.name}_first_block"  # xdot only (the "all" block adds torque, diagnostics, stiffness)
@@ -97,9 +140,6 @@ def generated_c(system_name: str, mode: str) -> Generated:
         source = m.group(0)
     else:
         raise SystemExit(f"{system_name} {mode}: {block} not found in the generated C source")
-    # exact model: the kernel's inputs are the leaves of (x, gains, nominal, task)
-    vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
-    assert len(vals) == sum(int(np.prod(s)) for s in cf.in_shapes), (len(vals), cf.in_shapes)
     init = jax.jit(jax.vmap(lambda x: S.initial_state(x, g, p, t, mode)))
     return Generated(source=source, prelude=c.PRELUDE_HEADER, block=block, include_dirs=[jax.ffi.include_dir()],
                      n_x=int(x0.size), in_values=vals, start=lambda xs: np.asarray(init(jnp.asarray(xs))),

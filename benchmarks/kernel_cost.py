@@ -44,18 +44,11 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(__file__))
-import floor  # noqa: E402  (its C literal for a float64 input)
+import floor  # noqa: E402  (the paper loop, a C literal for a float64 input, the C clock)
 
-MAIN = r"""
-#include <stdio.h>
-#include <stdlib.h>
-#include <string.h>
-#include <time.h>
-static double now(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return ts.tv_sec + 1e-9 * ts.tv_nsec;
-}
+MAIN = (
+    floor.C_CLOCK
+    + r"""
 static const double base[$N_IN] = {$BASE};
 typedef void (*block_fn)(const vd*, vd*);
 static const block_fn BLOCKS[] = {$BLOCKS};
@@ -100,6 +93,7 @@ int main(void) {
   return 0;
 }
 """
+)
 
 
 def _with_field(system, field, opts):
@@ -118,19 +112,13 @@ def one(system_name, mode, blocks, reps, dt=1e-3, per_output=False, cflags=None)
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import numpy as np
 
-    import jaxmm
-    from jaxmm import fields, linalg
+    from jaxmm import linalg
     from jaxmm.fastpath import c, closed_form
 
-    settings = jaxmm.Settings.from_env()
-    S = jaxmm.get_system(system_name)
-    g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
-    x0 = jnp.asarray(S.paper_state())
-    cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                               example=(x0, (g, p, p, t)), settings=settings)  # fmt: skip
+    loop = floor.paper_loop(system_name, mode)
+    S, x0, (g, p, t), cf, vals, settings = loop
     if not cf.has_step:
         raise SystemExit(f"{system_name} {mode}: no C step kernel")
     source = cf.c_source
@@ -144,7 +132,6 @@ def one(system_name, mode, blocks, reps, dt=1e-3, per_output=False, cflags=None)
                                    cache_dir=settings.closed_form_dir)  # fmt: skip
             source += form.c_source
             blocks_[f"+{field}"] = f"{form.name}_all_block"
-    vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
     main = string.Template(MAIN).substitute(
         N_IN=len(vals), BASE=", ".join(map(floor._c_double, vals)), NB=blocks, REPS=reps, NX=x0.size, DT=repr(dt),
         N_OUT=sum(int(np.prod(s)) for s in cf.out_shapes), BLOCKS=", ".join(blocks_.values()),

@@ -32,16 +32,11 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(__file__))
-import floor  # noqa: E402  (its C literal for a float64 input)
+import floor  # noqa: E402  (the paper loop, a C literal for a float64 input, the C clock)
 
-MAIN = r"""
-#include <stdio.h>
-#include <time.h>
-static double now(void) {
-  struct timespec ts;
-  clock_gettime(CLOCK_MONOTONIC, &ts);
-  return ts.tv_sec + 1e-9 * ts.tv_nsec;
-}
+MAIN = (
+    floor.C_CLOCK
+    + r"""
 static const double base[$NB] = {$BASE};
 int main(void) {
   enum { NX = $NX, NACC = $NACC, NARGS = $NARGS, M = 64, NIN = NX + NACC + 1 + NARGS + 4,
@@ -68,6 +63,7 @@ int main(void) {
   return 0;
 }
 """
+)
 
 
 def build(configs, directory):
@@ -75,7 +71,6 @@ def build(configs, directory):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import numpy as np
 
     import jaxmm
@@ -90,18 +85,13 @@ def build(configs, directory):
     flags = [f for f in c._FLAGS if f not in ("-fPIC", "-shared")]
     exes = {}
     for system_name, mode in configs:
-        S = jaxmm.get_system(system_name)
-        g, p, t = jax.tree_util.tree_map(jnp.asarray, (S.paper_gains(), S.Params(), S.paper_task()))
-        x0 = jnp.asarray(S.initial_state(jnp.asarray(S.paper_state()), g, p, t, mode))
-        cf = fields.closed_form_of(S, mode=mode, coriolis="christoffel", correction=True, exact_model=True,
-                                   example=(x0, (g, p, p, t)), settings=settings)  # fmt: skip
+        _, x0, (g, p, t), cf, vals, _ = floor.paper_loop(system_name, mode, initial=True)
         info = jax.eval_shape(lambda *a, cf=cf: cf(*a), x0, g, p, t)[1]
         upd = fields.summary_update_form(int(x0.size), info, (summ.SummaryConfig(), 1e-6, 0.0), settings)
         lanes = c.time_lanes_pay(cf.c_source, cf.name)
         kernel = c.steps_source("K", cf.name, upd.name, cf.in_shapes, cf.out_shapes, upd.in_shapes, upd.out_shapes,
                                 64, time_lanes=lanes)  # fmt: skip
         src = cf.c_source + upd.c_source + kernel
-        vals = np.concatenate([np.ravel(np.asarray(v, float)) for v in jax.tree_util.tree_leaves((x0, g, p, t))])
         n_acc = sum(int(np.prod(s)) for s in upd.out_shapes)
         for kind, distinct in (("one", 0), ("block", 1)):
             main = string.Template(MAIN).substitute(

@@ -211,6 +211,12 @@ def _ops(lines) -> int:
     return sum(len(_OP.findall(ln.partition("=")[2])) for ln in lines)
 
 
+def _block(name: str, arg_names: list[str], body: list[str], signature="const vd* in, vd* out", attrs="") -> list:
+    """A block function ``{attrs}static void {name}({signature})``: the inputs read from ``in``, then ``body``."""
+    return [f"{attrs}static void {name}({signature}) {{",
+            *[f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)], *body, "}"]  # fmt: skip
+
+
 def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, in_shapes, out_shapes) -> str:
     """C source of the block function and the FFI handler ``{name}_ffi`` (see the module docstring);
     :func:`build` compiles one or more of these after :data:`PRELUDE_HEADER`.
@@ -220,11 +226,6 @@ def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list
     pr = CPrinter({s: n for s, n in zip(arg_syms, arg_names, strict=True)})
     lines = _block(f"{name}_block", arg_names, _statements(pr, outputs, 0, "t"))
     return "\n".join(lines) + "\n" + _handler(name, len(arg_syms), len(outputs), in_shapes, out_shapes)
-
-
-def _block(name: str, arg_names: list[str], body: list[str]) -> list[str]:
-    return [f"static void {name}(const vd* in, vd* out) {{", *[f"  const vd {n} = in[{i}];" for i, n in
-            enumerate(arg_names)], *body, "}"]  # fmt: skip
 
 
 LANES_PAY = 1.45  # see time_lanes_pay
@@ -255,9 +256,8 @@ def pair_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, 
     lines = [f"/* {name}: operations: first {n_head}, all {n_all} */"]
     if n_all > LANES_PAY * n_head:
         tail = _statements(CPrinter(dict(names)), outputs[n_first:], n_first, "u")
-        lines += [f"JM_ONE_BODY static void {name}_eval(const vd* in, vd* out, int all) {{"]
-        lines += [f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)]
-        lines += [*head, "  if (!all) return;", *tail, "}"]
+        body = [*head, "  if (!all) return;", *tail]
+        lines += _block(f"{name}_eval", arg_names, body, "const vd* in, vd* out, int all", attrs="JM_ONE_BODY ")
         lines.append(f"static void {name}_all_block(const vd* in, vd* out) {{ {name}_eval(in, out, 1); }}")
         lines.append(f"static void {name}_first_block(const vd* in, vd* out) {{ {name}_eval(in, out, 0); }}")
     else:
