@@ -1,23 +1,33 @@
 """The performance issue's targets, measured side by side in one run: jaxmm against the machine's floor.
 
     .venv/bin/python benchmarks/targets.py [--systems nhh,nhnh] [--modes dynamic,kinematic] [--batch 4096]
-        [--steps 1000] [--roa 64] [--roa-t 20] [--skip-roa] [--json PATH]
+        [--steps 1000] [--rounds 5] [--roa 64] [--roa-t 20] [--roa-rounds 2] [--skip-roa] [--json PATH]
+
+A smoke run: ``benchmarks/targets.py --systems nhh --modes kinematic --batch 64 --steps 50 --rounds 1 --roa 4
+--roa-t 0.05 --roa-rounds 1``.
 
 For each system and mode (one process, so the ratios compare like with like on the machine at hand):
 
 - the floor (:mod:`floor`, this folder: the generated xdot formulas in a plain C RK4 program, -O3 -ffast-math,
   OpenMP) at ``--batch`` on 2 threads, and its batch-1 cost (one RK4 step of one vector on one thread);
 - ``Simulator(system, mode=...)`` (the default path: the multi-step C kernel with the summaries folded in),
-  batch ``--batch``, both cores (``jaxmm.use_host_devices(2)``), us per rollout-step (best of 3, warm);
+  batch ``--batch``, both cores (``jaxmm.use_host_devices(2)``), us per rollout-step (warm);
 - one rollout (batch 1) of the paper scenario, 20 s at dt 1e-3 saving every 0.01 s (what ``jaxmm simulate``
-  runs), us per RK4 step and ms per rollout (best of 5, warm);
+  runs), us per RK4 step and ms per rollout (warm);
 - the ratios of each to the floor.
+
+The four are measured ``--rounds`` times in turn (floor, jaxmm, floor, jaxmm, ...) and each figure is the
+minimum over the rounds: on a shared host the noise comes and goes over seconds to minutes (the floor alone has
+moved by 40 % between runs minutes apart), and taken in turns both sides meet the same quiet moments.
 
 Then the user-facing row (``--skip-roa`` skips it): a ``--roa`` x ``--roa`` region-of-attraction sweep (init.l x
 init.theta_err) of (nh,nh) dynamic rollouts, ``--roa-t`` s at dt 1e-3, chunk_size 512, through
-``jaxmm.studies.sweep.run.run_sweep`` (the code ``jaxmm sweep`` runs), cold (a fresh closed-form cache and XLA
-caches off: derivation and compilation included) and warm (a second sweep into a new directory), against the
-floor's time for the same number of rollout-steps.
+``jaxmm.studies.sweep.run.run_sweep`` (the code ``jaxmm sweep`` runs), cold once (a fresh closed-form cache and
+XLA caches off: derivation and compilation included), then warm ``--roa-rounds`` times (new directories, the
+closed form cached), each warm sweep in turn with the floor and with one ``Simulator`` batch of the same number
+of rollouts over the same time (what the sweep runner must not lose against), against the floor's time for the
+same number of rollout-steps. Last, the same sweep through the CLI, ``jaxmm sweep``, in fresh processes: cold,
+warm, and warm with ``--no-report`` (wall clock of everything a user waits for).
 
 Times are wall clock; the CPU and its SIMD flags are printed. Machines change: compare only ratios from one run.
 """
@@ -57,48 +67,91 @@ lin = [-3.0, 3.0, {n}]
 """
 
 
-def best_of(fn, reps):
+def timed(fn):
+    t0 = time.perf_counter()
     fn()
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return min(out)
+    return time.perf_counter() - t0
 
 
-def measure(system, mode, batch, steps, directory, settings):
+def measure(system, mode, batch, steps, rounds, directory, settings):
+    """One system and mode: the floor and jaxmm, batch ``batch`` and batch 1, measured ``rounds`` times round
+    robin (floor, jaxmm, floor, jaxmm, ...), each figure the minimum over the rounds. Host noise comes and goes
+    over seconds to minutes on shared machines (the floor alone moved by 40 % between runs minutes apart); taken
+    in turns, both sides see the same quiet moments, so the ratio of minima is what one quiet run would give."""
     gen = floor.generated_c(system, mode)
     exe, _ = floor.build(gen, directory)
     x0s = floor.initial_states(gen, batch)
-    fl2 = floor.run_floor(exe, gen.start(x0s), threads=2, steps=steps, reps=3, dt=1e-3)[0] / (batch * steps) * 1e6
     n1 = 20000
-    fl1 = floor.run_floor(exe, gen.start(x0s[:4]), threads=1, steps=n1, reps=3, dt=1e-3)[0] / n1 * 1e6
     sim = jaxmm.Simulator(system, t_final=steps * 1e-3, dt=1e-3, mode=mode, settings=settings)
-    big = best_of(lambda: sim.run(x0=x0s), 3) / (batch * steps) * 1e6
     one = jaxmm.Simulator(system, t_final=20.0, dt=1e-3, mode=mode, save_dt=0.01, settings=settings)
-    t1 = best_of(lambda: one.run(), 5)
-    return dict(system=system, mode=mode, batch=batch, rhs=sim.rhs_kind, floor_us=fl2, sim_us=big,
+    sim.run(x0=x0s)  # compile (and derive) outside the rounds
+    one.run()
+    fl2 = big = fl1 = t1 = float("inf")
+    for _ in range(rounds):
+        # reps=2: the floor program's best of two (its first pass pays page faults and thread start).
+        fl2 = min(fl2, floor.run_floor(exe, gen.start(x0s), threads=2, steps=steps, reps=2, dt=1e-3)[0])
+        big = min(big, timed(lambda: sim.run(x0=x0s)))
+        fl1 = min(fl1, floor.run_floor(exe, gen.start(x0s[:4]), threads=1, steps=n1, reps=2, dt=1e-3)[0])
+        t1 = min(t1, timed(one.run), timed(one.run))
+    fl2, big = fl2 / (batch * steps) * 1e6, big / (batch * steps) * 1e6
+    fl1 = fl1 / n1 * 1e6
+    return dict(system=system, mode=mode, batch=batch, rounds=rounds, rhs=sim.rhs_kind, floor_us=fl2, sim_us=big,
                 ratio=big / fl2, floor_vector_step_us=fl1, batch1_step_us=t1 / one.n_steps * 1e6,
                 batch1_rollout_ms=t1 * 1e3, batch1_ratio=(t1 / one.n_steps * 1e6) / fl1)  # fmt: skip
 
 
-def roa(n, t, floor_us, directory):
+def roa(n, t, rounds, directory, settings):
+    """The user-facing row: a cold sweep once, then ``rounds`` warm sweeps, each between a run of the floor (the
+    (nh,nh) dynamic program on 2 threads, batch n*n, 1000 steps) and one ``Simulator`` batch of the same n*n
+    rollouts over the same t seconds (the "one big batch" the sweep runner should not lose against); each figure
+    the minimum over its rounds."""
     from jaxmm.runtime import Settings
     from jaxmm.studies.sweep import parse_spec
     from jaxmm.studies.sweep.run import run_sweep
 
     spec = parse_spec(ROA_SPEC.format(n=n, t=t), "roa.toml")
     cold = Settings(cache_dir=os.path.join(directory, "cold_cache"), xla_cache="0")
-    out = {}
-    for label, settings in (("cold", cold), ("warm", cold)):
-        t0 = time.perf_counter()
-        run_sweep(spec, os.path.join(directory, f"roa_{label}"), progress=False, settings=settings)
-        out[label] = time.perf_counter() - t0
+    gen = floor.generated_c("nhnh", "dynamic")
+    exe, _ = floor.build(gen, directory)
+    x0s = floor.initial_states(gen, spec.n_runs)
+    fl_steps = 1000
+    big = jaxmm.Simulator("nhnh", t_final=t, dt=1e-3, mode="dynamic", save_dt=t, settings=settings)
+
+    def sweep(label):
+        return timed(lambda: run_sweep(spec, os.path.join(directory, f"roa_{label}"), progress=False,
+                                       settings=cold))  # fmt: skip
+
+    out = dict(cold_s=sweep("cold"), warm_s=float("inf"), floor_step_s=float("inf"), batch_s=float("inf"))
+    big.run(x0=x0s)  # compile outside the rounds (a batch's shape is part of what is compiled)
+    for r in range(rounds):
+        fl = floor.run_floor(exe, gen.start(x0s), threads=2, steps=fl_steps, reps=2, dt=1e-3)[0]
+        out["floor_step_s"] = min(out["floor_step_s"], fl / (spec.n_runs * fl_steps))
+        out["warm_s"] = min(out["warm_s"], sweep(f"warm{r}"))
+        out["batch_s"] = min(out["batch_s"], timed(lambda: big.run(x0=x0s)))
     steps = spec.n_runs * round(t / 1e-3)
-    fl = floor_us * steps * 1e-6
-    return dict(n_runs=spec.n_runs, rollout_steps=steps, floor_s=fl, cold_s=out["cold"], warm_s=out["warm"],
-                cold_ratio=out["cold"] / fl, warm_ratio=out["warm"] / fl)  # fmt: skip
+    fl = out.pop("floor_step_s") * steps
+    return dict(n_runs=spec.n_runs, rollout_steps=steps, rounds=rounds, floor_s=fl, **out,
+                cold_ratio=out["cold_s"] / fl, warm_ratio=out["warm_s"] / fl, batch_ratio=out["batch_s"] / fl,
+                warm_over_batch=out["warm_s"] / out["batch_s"])  # fmt: skip
+
+
+def cli(n, t, floor_s, directory):
+    """The same sweep as a user runs it: ``jaxmm sweep FILE --out DIR`` in a fresh process (imports, JAX's start,
+    loading the closed form and the C library, the store, compiling, the report with its re-run representative
+    rollouts: everything), wall clock. Cold: a new cache directory (``$JAXMM_CACHE_DIR``); warm: a second run on
+    it (the CLI keeps XLA's compiled programs there too), with the report and with ``--no-report``."""
+    import subprocess
+
+    spec = os.path.join(directory, "roa_cli.toml")
+    with open(spec, "w") as f:
+        f.write(ROA_SPEC.format(n=n, t=t))
+    env = dict(os.environ, JAXMM_CACHE_DIR=os.path.join(directory, "cli_cache"))
+    out = {}
+    for label, extra in (("cold", []), ("warm", []), ("warm_no_report", ["--no-report"])):
+        cmd = [sys.executable, "-m", "jaxmm.cli", "sweep", spec, "--out", os.path.join(directory, f"cli_{label}"),
+               "-q", *extra]  # fmt: skip
+        out[f"{label}_s"] = timed(lambda c=cmd: subprocess.run(c, check=True, env=env, capture_output=True))
+    return dict(out, **{f"{k[:-2]}_ratio": v / floor_s for k, v in out.items()})
 
 
 def main():
@@ -110,6 +163,8 @@ def main():
     ap.add_argument("--roa", type=int, default=64)
     ap.add_argument("--roa-t", type=float, default=20.0)
     ap.add_argument("--skip-roa", action="store_true")
+    ap.add_argument("--rounds", type=int, default=5, help="round-robin rounds per system and mode (minima)")
+    ap.add_argument("--roa-rounds", type=int, default=2, help="warm sweeps, each beside the floor and one batch")
     ap.add_argument("--json")
     a = ap.parse_args()
     info = floor.cpu_info()
@@ -119,7 +174,7 @@ def main():
         settings = jaxmm.Settings(cache_dir=os.environ.get("JAXMM_CACHE_DIR") or os.path.join(d, "cache"))
         for s in a.systems.split(","):
             for m in a.modes.split(","):
-                r = measure(s, m, a.batch, a.steps, d, settings)
+                r = measure(s, m, a.batch, a.steps, a.rounds, d, settings)
                 rows.append(r)
                 print(f"{s:5s} {m:9s} batch {a.batch}: jaxmm {r['sim_us']:.3f} us/rollout-step, floor "
                       f"{r['floor_us']:.3f} -> {r['ratio']:.2f}x | batch 1: {r['batch1_step_us']:.2f} us/step "
@@ -127,14 +182,17 @@ def main():
                       f"{r['floor_vector_step_us']:.2f} -> {r['batch1_ratio']:.2f}x", flush=True)  # fmt: skip
         result["rows"] = rows
         if not a.skip_roa:
-            fl = next((r["floor_us"] for r in rows if (r["system"], r["mode"]) == ("nhnh", "dynamic")), None)
-            if fl is None:
-                fl = measure("nhnh", "dynamic", a.batch, a.steps, d, settings)["floor_us"]
-            r = roa(a.roa, a.roa_t, fl, d)
+            r = roa(a.roa, a.roa_t, a.roa_rounds, d, settings)
             result["roa"] = r
             print(f"ROA {a.roa}x{a.roa} (nh,nh) dynamic {a.roa_t:g} s: warm {r['warm_s']:.1f} s, cold "
                   f"{r['cold_s']:.1f} s, floor {r['floor_s']:.1f} s -> warm {r['warm_ratio']:.2f}x, cold "
-                  f"{r['cold_ratio']:.2f}x", flush=True)  # fmt: skip
+                  f"{r['cold_ratio']:.2f}x | the same rollouts as one Simulator batch {r['batch_s']:.1f} s "
+                  f"({r['batch_ratio']:.2f}x): sweep / batch {r['warm_over_batch']:.2f}", flush=True)  # fmt: skip
+            c = cli(a.roa, a.roa_t, r["floor_s"], d)
+            result["roa_cli"] = c
+            print(f"`jaxmm sweep` of it, wall: cold {c['cold_s']:.1f} s ({c['cold_ratio']:.2f}x), warm "
+                  f"{c['warm_s']:.1f} s ({c['warm_ratio']:.2f}x), warm --no-report {c['warm_no_report_s']:.1f} s "
+                  f"({c['warm_no_report_ratio']:.2f}x the floor)", flush=True)  # fmt: skip
     result["cpu"] = info
     if a.json:
         with open(a.json, "w") as f:

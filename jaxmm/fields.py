@@ -228,7 +228,7 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
         steps = None
         try:
             if summary is not None and cf.has_step:  # one library: the field's kernels and the multi-step ones
-                info_struct = jax.eval_shape(lambda *a: cf(*a), *_struct(unpack(*example)))[1]
+                info_struct = cf.out_struct[1]
                 upd = summary_update_form(int(jnp.size(example[0])), info_struct, summary, settings)
                 kern, multi = build_with_steps(cf, upd, settings.closed_form_dir, settings.cc, (1, STEPS_ROWS))
                 steps = _steps_method(cf, multi, summary, exact_model)

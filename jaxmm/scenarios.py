@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -85,16 +86,14 @@ def _lambda_matrix(key, nums):
 def _platform_from_frenet(x0, path, init):
     """(x0 with (x, y, theta) placed at Frenet coordinates (s, l, theta~) of the platform path, and 1 - c(s) l of
     that request: at or below 0 the request lies outside the Frenet chart (a circle's l beyond its radius on the
-    inner side), and the pose it gives has other Frenet coordinates of its own)."""
-    fr = frenet(path, jnp.asarray(x0[:2]), jnp.asarray(x0[2]))
-    s = init.get("s", float(fr.s))
-    l = init.get("l", float(fr.l))
-    th = init.get("theta_err", float(fr.theta))
-    th_r = float(path.tangent_angle(jnp.asarray(s)))
-    p = np.asarray(path.position(jnp.asarray(s))) + l * np.array([-np.sin(th_r), np.cos(th_r)])
-    out = np.array(x0, dtype=float)
-    out[:3] = [p[0], p[1], th_r + th]
-    return out, 1.0 - float(path.curvature(jnp.asarray(s))) * l
+    inner side), and the pose it gives has other Frenet coordinates of its own).
+
+    One run is a batch of one of :func:`_platform_from_frenet_batch`: the same compiled programs, so a sweep's
+    runs equal their one-scenario counterparts bit for bit by construction."""
+    rows = jax.tree_util.tree_map(lambda a: np.asarray(a)[None], path)
+    asked = {k: np.array([init[k]], dtype=float) for k in ("s", "l", "theta_err") if k in init}
+    out, margin = _platform_from_frenet_batch(np.asarray(x0, dtype=float)[None], rows, asked)
+    return out[0], float(margin[0])
 
 
 # --- paths -------------------------------------------------------------------------------------------------
@@ -629,19 +628,31 @@ def _batch_noise(sensor, system: System, items: list, B: int):
     return Sensor(seed=seed, sigma=sigma, bias=bias, sample=np.zeros((B, n)))
 
 
+def _frenet_rows(path, xy, heading):
+    """frenet() of every row: path leaves (B, ...), xy (B, 2), heading (B,)."""
+    return jax.vmap(frenet)(path, xy, heading)
+
+
+def _frames_at(path, s):
+    """(tangent angle, position (2,), curvature) of every row's path at its s: leaves (B, ...)."""
+    return jax.vmap(lambda q, u: (q.tangent_angle(u), q.position(u), q.curvature(u)))(path, s)
+
+
+# Compiled, not run op by op: eagerly, each of their ~100 small operations is compiled on first use at every new
+# batch size (0.9 s per size measured: a sweep paid it validating its file, at its first chunk and at a short last
+# chunk); jitted, each is one program per path kind and batch size. Same operations, so the same values.
+_frenet_rows_jit = jax.jit(_frenet_rows)
+_frames_at_jit = jax.jit(_frames_at)
+
+
 def _platform_from_frenet_batch(x0, path, init: dict):
     """:func:`_platform_from_frenet` for every row of ``x0`` (B, n_x), ``init`` = {name: (B,) values}, ``path``
     with leaves (B, ...) (each run's own): (x0, the requests' 1 - c l (B,))."""
-    import jax
-
-    fr = jax.vmap(frenet)(path, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2]))
+    fr = _frenet_rows_jit(path, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2]))
     s = init.get("s", np.asarray(fr.s, dtype=float))
     l = init.get("l", np.asarray(fr.l, dtype=float))
     th = init.get("theta_err", np.asarray(fr.theta, dtype=float))
-    s_j = jnp.asarray(s)
-    th_r = np.asarray(jax.vmap(lambda q, u: q.tangent_angle(u))(path, s_j), dtype=float)
-    p = np.asarray(jax.vmap(lambda q, u: q.position(u))(path, s_j), dtype=float)
-    curv = np.asarray(jax.vmap(lambda q, u: q.curvature(u))(path, s_j), dtype=float)
+    th_r, p, curv = (np.asarray(a, dtype=float) for a in _frames_at_jit(path, jnp.asarray(s)))
     p = p + l[:, None] * np.stack([-np.sin(th_r), np.cos(th_r)], axis=1)
     out = np.array(x0, dtype=float)
     out[:, 0], out[:, 1], out[:, 2] = p[:, 0], p[:, 1], th_r + th

@@ -84,6 +84,13 @@ class ClosedForm:
         return jax.tree_util.tree_unflatten(self.out_tree, res)
 
     @property
+    def out_struct(self):
+        """The outputs' pytree of jax.ShapeDtypeStruct for unbatched arguments (what jax.eval_shape of the call
+        gives, without tracing the generated expressions)."""
+        leaves = [jax.ShapeDtypeStruct(s, d) for s, d in zip(self.out_shapes, self.out_dtypes, strict=True)]
+        return jax.tree_util.tree_unflatten(self.out_tree, leaves)
+
+    @property
     def has_c(self) -> bool:
         """Whether a C kernel exists: every input and output is float64 (or int32, held as doubles; no C compiler is
         needed to know)."""
@@ -112,13 +119,16 @@ def _arg_names(args) -> list[str]:
     return out
 
 
-def jaxpr_key(fn, example_args, name: str) -> str:
-    """The cache key of ``fn``'s closed form: a hash of its jaxpr (traced with every inner jit inlined: how a
-    jaxpr names and shares sub-jaxprs depends on what the process traced before), constants and versions."""
+def jaxpr_key(fn, example_args, name: str):
+    """(key, out_shape): the cache key of ``fn``'s closed form, a hash of its jaxpr (traced with every inner jit
+    inlined: how a jaxpr names and shares sub-jaxprs depends on what the process traced before), constants and
+    versions; and ``fn``'s output as a pytree of ShapeDtypeStructs, from the same trace (a form found in the cache
+    costs this one trace of ``fn``, about a second for a closed loop)."""
     with jax.disable_jit():
-        flat_jaxpr = jax.make_jaxpr(fn)(*example_args)
+        flat_jaxpr, out_shape = jax.make_jaxpr(fn, return_shape=True)(*example_args)
     consts = [np.asarray(c).tobytes().hex() for c in flat_jaxpr.consts]
-    return hashlib.sha256(f"{CODEGEN_VERSION}.{C_VERSION}\n{name}\n{flat_jaxpr}\n{consts}".encode()).hexdigest()[:20]
+    key = hashlib.sha256(f"{CODEGEN_VERSION}.{C_VERSION}\n{name}\n{flat_jaxpr}\n{consts}".encode()).hexdigest()[:20]
+    return key, out_shape
 
 
 def closed_form(fn, *example_args, name: str = "f", cache_dir: Path | None = None, on_derive=None) -> ClosedForm:
@@ -135,12 +145,10 @@ def closed_form(fn, *example_args, name: str = "f", cache_dir: Path | None = Non
 
     from . import emit, symbolic
 
-    closed = jax.make_jaxpr(fn)(*example_args)
-    out_shape = jax.eval_shape(fn, *example_args)
+    key, out_shape = jaxpr_key(fn, example_args, name)
     out_leaves, out_tree = jax.tree_util.tree_flatten(out_shape)
     leaves, in_tree = jax.tree_util.tree_flatten(example_args)
     in_shapes = tuple(tuple(np.shape(x)) for x in leaves)
-    key = jaxpr_key(fn, example_args, name)
     path = Path(cache_dir or ".") / f"{name}_{key}.py"
     arg_names = _arg_names(example_args)
     c_path = path.with_suffix(".c")
@@ -154,6 +162,7 @@ def closed_form(fn, *example_args, name: str = "f", cache_dir: Path | None = Non
     if source is None:
         if on_derive is not None:
             on_derive(name)
+        closed = jax.make_jaxpr(fn)(*example_args)  # inner jits kept: what the symbolic evaluator was built on
         syms = [sp.Symbol(n) for n in arg_names]
         args, k = [], 0
         for shape in in_shapes:
