@@ -131,7 +131,7 @@ def generated_c(system_name: str, mode: str) -> Generated:
         raise SystemExit(f"{system_name} {mode}: no C kernel")
     block = f"{cf.name}_first_block"  # xdot only (the "all" block adds torque, diagnostics, stiffness)
     m = re.search(rf"^static void {block}\(const vd\* in, vd\* out\) \{{\n.*?^\}}\n", cf.c_source, re.S | re.M)
-    # or the part of the two blocks' shared body (jaxmm.fastpath.c.pair_source) before the xdot-only call returns
+    # or the part of the two blocks' shared body (jaxmm.fastpath.c_print.pair_source) before the xdot-only call returns
     shared = re.search(rf"^JM_ONE_BODY static void {cf.name}_eval\(const vd\* in, vd\* out, int all\) \{{\n(.*?)"
                        rf"^  if \(!all\) return;\n", cf.c_source, re.S | re.M)  # fmt: skip
     if shared is not None:

@@ -19,7 +19,7 @@ of ``--reps`` passes, us per rollout:
 - ``step``: the fused RK4 step (``all`` + 3 ``first`` + the stage updates), one call per step;
 - how many of xdot's components (over all blocks and lanes) ``all`` and ``first`` compute differently in the
   last bits: the single-rollout path of ``kernels/steps.c.in`` needs none (where it is compiled in, the two share
-  one body, :func:`jaxmm.fastpath.c.pair_source`).
+  one body, :func:`jaxmm.fastpath.c_print.pair_source`).
 
 Each block is timed twice, round robin, and the better time kept (a single pass penalised whichever came first).
 ``--cflags``: compile with these flags instead of the kernels' own, e.g. without ``-fassociative-math`` and with

@@ -150,7 +150,11 @@ def cli(n, t, floor_s, directory):
     for label, extra in (("cold", []), ("warm", []), ("warm_no_report", ["--no-report"])):
         cmd = [sys.executable, "-m", "jaxmm.cli", "sweep", spec, "--out", os.path.join(directory, f"cli_{label}"),
                "-q", *extra]  # fmt: skip
-        out[f"{label}_s"] = timed(lambda c=cmd: subprocess.run(c, check=True, env=env, capture_output=True))
+        t0 = time.perf_counter()
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        out[f"{label}_s"] = time.perf_counter() - t0
+        if done.returncode:
+            sys.exit(f"{' '.join(cmd)} failed (exit {done.returncode}):\n{done.stderr}")
     return dict(out, **{f"{k[:-2]}_ratio": v / floor_s for k, v in out.items()})
 
 

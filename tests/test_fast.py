@@ -253,7 +253,7 @@ def test_c_kernel_batch_layouts_equal_one_rollout_at_a_time():
 )
 def test_c_xdot_only_block_is_the_all_outputs_blocks_xdot_bit_for_bit(name, mode):
     """Where the single-rollout path is compiled in (jaxmm.fastpath.c.time_lanes_pay), its stage 1 comes from the
-    xdot-only block and a batch's from the all-outputs block: they share one body (c.pair_source), so xdot agrees
+    xdot-only block and a batch's from the all-outputs block: they share one body (c_print.pair_source), so xdot agrees
     in every bit at any state. Compiled as two functions they did not: 10 348 of 53 248 components differed in
     the last bits for (nh,h) dynamic (benchmarks/kernel_cost.py, BENCHMARKS.md)."""
     S_ = jaxmm.get_system(name)

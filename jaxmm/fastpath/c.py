@@ -8,8 +8,8 @@ materialise instead costs as much in memory traffic and kernel launches).
 A C function computes every intermediate once, in registers, for ``BLK``
 rollouts at a time (one SIMD vector of float64 per value).
 
-What is emitted, from the same SymPy expressions as the Python closed form
-(:mod:`jaxmm.fastpath.emit`):
+What is emitted, from the same SymPy expressions as the Python closed form (printed by
+:mod:`jaxmm.fastpath.c_print`, the C side of :mod:`jaxmm.fastpath.emit`):
 
 - a block function: straight-line code on GCC/Clang vector-extension types
   (``vd``: BLK doubles; ``vl``: a lane mask), one statement per temporary of
@@ -17,7 +17,7 @@ What is emitted, from the same SymPy expressions as the Python closed form
   auto-vectoriser gave up on the same code written as a loop over lanes
   (mixed mask precisions after if-conversion), leaving it scalar. A closed
   form's all-outputs and first-output blocks share one body
-  (:func:`pair_source`), so that both compute the first output alike, bit for bit;
+  (:func:`jaxmm.fastpath.c_print.pair_source`), so that both compute the first output alike, bit for bit;
 - an XLA FFI handler (the C API of ``xla/ffi/api/c_api.h``; no C++): it
   gathers ``BLK`` rollouts' inputs (an unbatched argument, e.g. shared gains,
   is read with stride 0 and broadcast into its vector once per call), calls
@@ -72,14 +72,9 @@ import tempfile
 import threading
 from pathlib import Path
 
-import sympy as sp
-
-from . import emit
-from . import symbolic as S
-
 BLK = 4  # default rollouts per block (one AVX2 float64 vector); lane_widths() picks per CPU
-# Bump when what kernel_source or pair_source emits changes (the block functions and handlers are cached with the
-# Python source); 7-11 were local experiments. (The prelude is not part of it: it is prepended at build time, keyed
+# Bump when what c_print.kernel_source or pair_source emits changes (the block functions and handlers are cached with
+# the Python source); 7-11 were local experiments. (The prelude is not part of it: it is prepended at build time, keyed
 # there.)
 C_VERSION = 12
 
@@ -106,63 +101,6 @@ _HANDLER = string.Template(_kernel_file("handler.c.in"))
 _STEP = string.Template(_kernel_file("step.c.in"))
 _STEPS = string.Template(_kernel_file("steps.c.in"))
 
-_CFUNCS = {
-    sp.sin: "vsin", sp.cos: "vcos", sp.tan: "vtan", sp.exp: "vexp", sp.log: "vlog", sp.tanh: "vtanh",
-    S.Abs: "vfabs", S.Sqrt: "vsqrt", S.Sign: "vsign", S.Floor: "vfloor", S.Acos: "vacos", S.Asin: "vasin",
-    S.Atan: "vatan", S.Atan2: "vatan2", S.Fmod: "vfmod", S.Max: "vmax", S.Min: "vmin", S.BitOr: "vbitor",
-    S.BitAnd: "vbitand",
-}  # fmt: skip
-_BOOL = (S.Lt, S.Le, S.Gt, S.Ge, S.Eq, S.Ne, S.And, S.Or, S.Not, S.IsFinite)
-
-
-def is_bool(e) -> bool:
-    """Whether an expression is a predicate (printed as a lane mask ``vl``) rather than a number (``vd``)."""
-    if e is sp.true or e is sp.false or isinstance(e, _BOOL):
-        return True
-    return isinstance(e, S.Select) and is_bool(e.args[1])
-
-
-class CPrinter(emit.Printer):
-    """Prints SymPy expressions as C vector expressions over BLK rollouts (numbers ``vd``, predicates ``vl``)."""
-
-    def __call__(self, e) -> str:
-        if e in self.names:
-            return self.names[e]
-        if e is sp.true or e is sp.false:
-            return "VL_TRUE" if e is sp.true else "VL_FALSE"
-        if e.is_Number or isinstance(e, sp.NumberSymbol):
-            text = emit._literal(e)
-            return "VD(" + {"_m.nan": "NAN", "_m.inf": "INFINITY", "(-_m.inf)": "(-INFINITY)"}.get(text, text) + ")"
-        func = type(e)
-        if func in emit._CMP:
-            a, b = e.args
-            return f"({self(a)} {emit._CMP[func]} {self(b)})"
-        if func is S.Select:
-            c, a, b = e.args
-            return f"{'vsel_l' if is_bool(a) else 'vsel'}({self(c)}, {self(a)}, {self(b)})"
-        if func is S.And:
-            return f"({self(e.args[0])} & {self(e.args[1])})"
-        if func is S.Or:
-            return f"({self(e.args[0])} | {self(e.args[1])})"
-        if func is S.Not:
-            return f"(~{self(e.args[0])})"
-        if func is S.IsFinite:
-            return f"visfinite({self(e.args[0])})"
-        if func in _CFUNCS:
-            return f"{_CFUNCS[func]}({', '.join(self(a) for a in e.args)})"
-        if e.is_Add or e.is_Mul or e.is_Pow:
-            return super().__call__(e)
-        raise S.Unsupported(f"no C printer for {func.__name__}")
-
-    def _ipow(self, b, n):
-        return f"vpowi({b}, {n})"
-
-    def _sqrt(self, b):
-        return f"vsqrt({b})"
-
-    def _power(self, b, e):
-        return f"vpow({b}, {e})"
-
 
 def _braced(rows):
     return ", ".join("{" + ", ".join(str(v) for v in (list(r) or [0])) + "}" for r in rows)
@@ -181,7 +119,7 @@ def _offsets(shapes):
     return offs
 
 
-def _handler(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
+def ffi_handler(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     """The FFI handler ``{name}_ffi`` around the block function ``{name}_block``."""
     return _HANDLER.substitute(
         handler=f"{name}_ffi", block=f"{name}_block", name=name, n_in=n_in, n_out=n_out,
@@ -195,92 +133,24 @@ def _handler(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     )  # fmt: skip
 
 
-def _statements(pr, outputs, first_out: int, prefix: str) -> list[str]:
-    """The temporaries (of :func:`jaxmm.fastpath.emit.schedule`, named ``{prefix}k``) and the stores
-    ``out[first_out + k]`` of ``outputs``, printed by ``pr``."""
-    decl = lambda e: "vl" if is_bool(e) else "vd"  # noqa: E731
-    lines = [f"  const {decl(e)} {tmp} = {text};" for tmp, text, e in emit.schedule(outputs, pr, prefix)]
-    return lines + [f"  out[{first_out + k}] = {pr(e)};" for k, e in enumerate(outputs)]
-
-
-_OP = re.compile(r"[-+*/]|\bv\w+\(")
-
-
-def _ops(lines) -> int:
-    """Arithmetic operators and vector-function calls on the right of the statements (a cost proxy)."""
-    return sum(len(_OP.findall(ln.partition("=")[2])) for ln in lines)
-
-
-def _block(name: str, arg_names: list[str], body: list[str], signature="const vd* in, vd* out", attrs="") -> list:
-    """A block function ``{attrs}static void {name}({signature})``: the inputs read from ``in``, then ``body``."""
-    return [f"{attrs}static void {name}({signature}) {{",
-            *[f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)], *body, "}"]  # fmt: skip
-
-
-def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, in_shapes, out_shapes) -> str:
-    """C source of the block function and the FFI handler ``{name}_ffi`` (see the module docstring);
-    :func:`build` compiles one or more of these after :data:`PRELUDE_HEADER`.
-
-    ``outputs`` are the flat output expressions, in the order of ``out_shapes`` (each leaf row-major).
-    """
-    pr = CPrinter({s: n for s, n in zip(arg_syms, arg_names, strict=True)})
-    lines = _block(f"{name}_block", arg_names, _statements(pr, outputs, 0, "t"))
-    return "\n".join(lines) + "\n" + _handler(name, len(arg_syms), len(outputs), in_shapes, out_shapes)
-
-
-LANES_PAY = 1.45  # see time_lanes_pay
-
-
-def pair_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, n_first: int, in_shapes,
-                out_shapes) -> str:  # fmt: skip
-    """C source of a closed form's two block functions and their FFI handlers: ``{name}_all`` (every output) and
-    ``{name}_first`` (the first ``n_first``: the first output leaf, ``out_shapes[0]``).
-
-    Where the single-rollout path of kernels/steps.c.in pays (:func:`time_lanes_pay`) the two share one body,
-    ``{name}_eval``: the first outputs, then ``if (!all) return;``, then the rest, printed from the inputs anew
-    (temporaries ``u``: no value of the source lives across the return; the compiler merges what the two parts
-    share). Why: that path takes RK4's stage 1 from the xdot-only call where a batch takes it from the
-    all-outputs call, and two separately compiled blocks need not agree in the last bits (GCC reassociates and
-    contracts an expression differently when other outputs share its parts: about a fifth of xdot's components
-    differed in the dynamic loops); one body executes the same instructions up to the return. It costs the
-    xdot-only call a few per cent (the values the rest shares stay live up to the return; an earlier form that
-    reused the first part's temporaries after it was slower still) and saves stage 1 of one rollout much more
-    (measured, BENCHMARKS.md). ``JM_ONE_BODY`` (prelude) stops GCC cloning ``{name}_eval`` per constant argument.
-    Elsewhere: two separate blocks of :func:`kernel_source`. A comment records the operation counts
-    time_lanes_pay weighs: the xdot-only block's and every output's as one block.
-    """
-    names = {s: n for s, n in zip(arg_syms, arg_names, strict=True)}
-    head = _statements(CPrinter(dict(names)), outputs[:n_first], 0, "t")
-    every = _statements(CPrinter(dict(names)), outputs, 0, "t")
-    n_head, n_all = _ops(head), _ops(every)
-    lines = [f"/* {name}: operations: first {n_head}, all {n_all} */"]
-    if n_all > LANES_PAY * n_head:
-        tail = _statements(CPrinter(dict(names)), outputs[n_first:], n_first, "u")
-        body = [*head, "  if (!all) return;", *tail]
-        lines += _block(f"{name}_eval", arg_names, body, "const vd* in, vd* out, int all", attrs="JM_ONE_BODY ")
-        lines.append(f"static void {name}_all_block(const vd* in, vd* out) {{ {name}_eval(in, out, 1); }}")
-        lines.append(f"static void {name}_first_block(const vd* in, vd* out) {{ {name}_eval(in, out, 0); }}")
-    else:
-        lines += [*_block(f"{name}_all_block", arg_names, every), *_block(f"{name}_first_block", arg_names, head)]
-    return ("\n".join(lines) + "\n" + _handler(f"{name}_all", len(arg_syms), len(outputs), in_shapes, out_shapes)
-            + _handler(f"{name}_first", len(arg_syms), n_first, in_shapes, out_shapes[:1]))  # fmt: skip
-
-
 def step_source(name: str, n_in: int, n_out: int, in_shapes, out_shapes) -> str:
     """C source of ``{name}_step_ffi``: one RK4 step in one call, from the block functions of
     ``{name}_all`` (every output) and ``{name}_first`` (the first output leaf, the rate of the first
-    argument leaf; both of :func:`pair_source`). Its arguments are those of ``{name}_all`` and a
+    argument leaf; both of :func:`~jaxmm.fastpath.c_print.pair_source`). Its arguments are those of ``{name}_all`` and a
     scalar dt last; its results those of ``{name}_all``, the first leaf replaced by the stepped state.
     Saves three calls, their gathers and scatters and XLA's three stage updates per step.
     """
     n_x = _size(out_shapes[0])
     block = _STEP.substitute(name=name, n_in=n_in, n_x=n_x, all=f"{name}_all", first=f"{name}_first")
-    return block + _handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
+    return block + ffi_handler(f"{name}_step", n_in + 1, n_out, [*in_shapes, ()], out_shapes)
+
+
+LANES_PAY = 1.45  # see time_lanes_pay
 
 
 def time_lanes_pay(source: str, rhs: str) -> bool:
     """Whether the single-rollout path of kernels/steps.c.in pays for the closed loop ``rhs`` of ``source`` (of
-    :func:`pair_source`, which then gives its two blocks one body): it trades BLK - 1 all-outputs
+    :func:`~.c_print.pair_source`, which then gives its two blocks one body): it trades BLK - 1 all-outputs
     calls per BLK steps for BLK xdot-only ones, a gain where the all-outputs block costs more than about 4/3 of
     the xdot-only one. Judged by operation counts (LANES_PAY = 1.45: a margin over 4/3). Measured on one rollout:
     (nh,h) kinematic (ratio 1.9) 0.59 -> 0.54 us per step; (nh,nh) kinematic (1.2) 1.03 -> 1.06 with the path, so
@@ -295,7 +165,7 @@ def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, u
                  m_rows: int, time_lanes: bool = False) -> str:  # fmt: skip
     """C source of ``{name}_ffi``: many RK4 steps per call with the summaries folded in after each step's first
     stage, over up to ``m_rows`` save intervals (``kernels/steps.c.in``), from the block functions of ``{rhs}``
-    (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`pair_source`, arguments (x, *args), outputs
+    (the closed loop: ``{rhs}_all`` and ``{rhs}_first`` of :func:`~.c_print.pair_source`, arguments (x, *args), outputs
     (xdot, info leaves...)) and ``{upd}`` (the summaries' update: arguments (acc leaves..., step, x, info
     leaves..., dt, t_tail), outputs the acc leaves).
 
@@ -319,7 +189,14 @@ def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, u
     in_shapes = [rhs_in_shapes[0], *acc_shapes, (), *rhs_in_shapes[1:], (), (), (), ()]
     out_shapes = [rhs_in_shapes[0], *acc_shapes, (m_rows, n_x), (m_rows, n_tau)]
     n_in = n_x + n_acc + 1 + n_args + 4
-    return block + _handler(name, n_in, n_x + n_acc + m_rows * (n_x + n_tau), in_shapes, out_shapes)
+    return block + ffi_handler(name, n_in, n_x + n_acc + m_rows * (n_x + n_tau), in_shapes, out_shapes)
+
+
+def block_function(name: str, arg_names: list[str], body: list[str], signature="const vd* in, vd* out",
+                   attrs="") -> list:  # fmt: skip
+    """A block function ``{attrs}static void {name}({signature})``: the inputs read from ``in``, then ``body``."""
+    return [f"{attrs}static void {name}({signature}) {{",
+            *[f"  const vd {n} = in[{i}];" for i, n in enumerate(arg_names)], *body, "}"]  # fmt: skip
 
 
 # --- building and loading ---------------------------------------------------------------------------------------
@@ -378,7 +255,7 @@ class BuildError(RuntimeError):
 
 
 def build(kernels: str, name: str, directory: Path, cc: str | None = None, blk: int = BLK) -> Path:
-    """Compile the prelude for ``blk`` lanes + ``kernels`` (of :func:`kernel_source`) into a shared library in
+    """Compile the prelude for ``blk`` lanes + ``kernels`` (of :mod:`jaxmm.fastpath.c_print`) into a shared library in
     ``directory`` with the compiler :func:`compiler` finds for ``cc``, cached by the source, the compiler
     command and the CPU."""
     import jax.ffi
@@ -467,9 +344,10 @@ def probe(directory: Path, cc: str | None = None) -> str | None:
     (checked once per process for each compiler and directory)."""
     key = (str(directory), cc)
     if key not in _PROBE:
-        x = sp.Symbol("x")
+        # Written out, not printed from SymPy: every process probes, and only a derivation needs SymPy.
+        source = "\n".join(block_function("jaxmm_probe_block", ["x"], ["  out[0] = x + x;"])) + "\n"
         try:
-            lib = build(kernel_source("jaxmm_probe", [x], ["x"], [2 * x], [()], [()]), "probe", directory, cc)
+            lib = build(source + ffi_handler("jaxmm_probe", 1, 1, [()], [()]), "probe", directory, cc)
             register(lib, "jaxmm_probe_ffi")
             _PROBE[key] = None
         except (BuildError, OSError) as e:

@@ -103,7 +103,7 @@ class Printer:
             return mag if p > 0 else f"(1.0 / {mag})"
         return self._power(b, self(ex))
 
-    # The three spellings a printer for another language overrides (jaxmm.fastpath.c.CPrinter).
+    # The three spellings a printer for another language overrides (jaxmm.fastpath.c_print.CPrinter).
     def _ipow(self, b: str, n: int) -> str:  # b ** n for an integer n >= 2
         return f"{b} ** {n}"
 

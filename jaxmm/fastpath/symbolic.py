@@ -24,10 +24,7 @@ from fractions import Fraction
 import numpy as np
 import sympy as sp
 
-
-class Unsupported(NotImplementedError):
-    """A primitive (or use of one) the symbolic evaluator cannot express in closed form."""
-
+from .unsupported import Unsupported  # noqa: F401 - raised here, and S.Unsupported elsewhere
 
 # --- opaque functions (printed by jaxmm.fastpath.emit) -------------------------------------------------
 
