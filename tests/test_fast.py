@@ -214,6 +214,24 @@ def test_disk_cache_is_used_and_keyed_on_the_function(tmp_path):
     assert len(list(tmp_path.glob("c_*.py"))) == 2
 
 
+def test_a_cached_closed_form_loads_and_runs_without_sympy():
+    """SymPy is for deriving (0.8 s of every process's start otherwise): a process that finds the loop's closed
+    form in the cache builds its field (C kernels where a compiler works) and runs without importing it."""
+    import subprocess
+    import sys
+
+    jaxmm.Simulator("nhh", t_final=0.005, dt=1e-3, mode="kinematic", settings=SETTINGS).run()  # cached now
+    code = (
+        "import sys, jax; jax.config.update('jax_enable_x64', True); import jaxmm; "
+        f"s = jaxmm.Simulator('nhh', t_final=0.005, dt=1e-3, mode='kinematic', "
+        f"settings=jaxmm.Settings(cache_dir={str(SETTINGS.cache_dir)!r})); r = s.run(); "
+        "print(r.field_kind); sys.exit(3 if 'sympy' in sys.modules else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"rc {proc.returncode} (3: SymPy was imported): {proc.stderr[-2000:]}"
+    assert "deriving" not in proc.stderr and proc.stdout.strip() == ("generated (c)" if HAVE_C else "generated (xla)")
+
+
 # --- the C kernels (jaxmm.codegen.c) ------------------------------------------------------------------------
 
 
