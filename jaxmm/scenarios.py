@@ -628,31 +628,29 @@ def _batch_noise(sensor, system: System, items: list, B: int):
     return Sensor(seed=seed, sigma=sigma, bias=bias, sample=np.zeros((B, n)))
 
 
+# Jitted, not run op by op: eagerly, each of these ~100 small operations is compiled on first use at every new batch
+# size (0.9 s per size measured: a sweep paid it validating its file, at its first chunk and at a short last chunk);
+# jitted, each function is one program per path kind and batch size. Same operations, so the same values.
+@jax.jit
 def _frenet_rows(path, xy, heading):
     """frenet() of every row: path leaves (B, ...), xy (B, 2), heading (B,)."""
     return jax.vmap(frenet)(path, xy, heading)
 
 
+@jax.jit
 def _frames_at(path, s):
     """(tangent angle, position (2,), curvature) of every row's path at its s: leaves (B, ...)."""
     return jax.vmap(lambda q, u: (q.tangent_angle(u), q.position(u), q.curvature(u)))(path, s)
 
 
-# Compiled, not run op by op: eagerly, each of their ~100 small operations is compiled on first use at every new
-# batch size (0.9 s per size measured: a sweep paid it validating its file, at its first chunk and at a short last
-# chunk); jitted, each is one program per path kind and batch size. Same operations, so the same values.
-_frenet_rows_jit = jax.jit(_frenet_rows)
-_frames_at_jit = jax.jit(_frames_at)
-
-
 def _platform_from_frenet_batch(x0, path, init: dict):
     """:func:`_platform_from_frenet` for every row of ``x0`` (B, n_x), ``init`` = {name: (B,) values}, ``path``
     with leaves (B, ...) (each run's own): (x0, the requests' 1 - c l (B,))."""
-    fr = _frenet_rows_jit(path, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2]))
+    fr = _frenet_rows(path, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2]))
     s = init.get("s", np.asarray(fr.s, dtype=float))
     l = init.get("l", np.asarray(fr.l, dtype=float))
     th = init.get("theta_err", np.asarray(fr.theta, dtype=float))
-    th_r, p, curv = (np.asarray(a, dtype=float) for a in _frames_at_jit(path, jnp.asarray(s)))
+    th_r, p, curv = (np.asarray(a, dtype=float) for a in _frames_at(path, jnp.asarray(s)))
     p = p + l[:, None] * np.stack([-np.sin(th_r), np.cos(th_r)], axis=1)
     out = np.array(x0, dtype=float)
     out[:, 0], out[:, 1], out[:, 2] = p[:, 0], p[:, 1], th_r + th

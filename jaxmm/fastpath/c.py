@@ -73,7 +73,7 @@ import threading
 from pathlib import Path
 
 BLK = 4  # default rollouts per block (one AVX2 float64 vector); lane_widths() picks per CPU
-# Bump when what c_print.kernel_source or pair_source emits changes (the block functions and handlers are cached with
+# Bump when what c_print.pair_source emits changes (the block functions and handlers are cached with
 # the Python source); 7-11 were local experiments. (The prelude is not part of it: it is prepended at build time, keyed
 # there.)
 C_VERSION = 12

@@ -90,23 +90,12 @@ def _ops(lines) -> int:
     return sum(len(_OP.findall(ln.partition("=")[2])) for ln in lines)
 
 
-def kernel_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, in_shapes, out_shapes) -> str:
-    """C source of the block function and the FFI handler ``{name}_ffi`` (see the module docstring);
-    :func:`build` compiles one or more of these after :data:`PRELUDE_HEADER`.
-
-    ``outputs`` are the flat output expressions, in the order of ``out_shapes`` (each leaf row-major).
-    """
-    pr = CPrinter({s: n for s, n in zip(arg_syms, arg_names, strict=True)})
-    lines = block_function(f"{name}_block", arg_names, _statements(pr, outputs, 0, "t"))
-    return "\n".join(lines) + "\n" + ffi_handler(name, len(arg_syms), len(outputs), in_shapes, out_shapes)
-
-
 def pair_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, n_first: int, in_shapes,
                 out_shapes) -> str:  # fmt: skip
     """C source of a closed form's two block functions and their FFI handlers: ``{name}_all`` (every output) and
     ``{name}_first`` (the first ``n_first``: the first output leaf, ``out_shapes[0]``).
 
-    Where the single-rollout path of kernels/steps.c.in pays (:func:`time_lanes_pay`) the two share one body,
+    Where the single-rollout path of kernels/steps.c.in pays (:func:`~.c.time_lanes_pay`) the two share one body,
     ``{name}_eval``: the first outputs, then ``if (!all) return;``, then the rest, printed from the inputs anew
     (temporaries ``u``: no value of the source lives across the return; the compiler merges what the two parts
     share). Why: that path takes RK4's stage 1 from the xdot-only call where a batch takes it from the
@@ -115,8 +104,9 @@ def pair_source(name: str, arg_syms: list, arg_names: list[str], outputs: list, 
     differed in the dynamic loops); one body executes the same instructions up to the return. It costs the
     xdot-only call a few per cent (the values the rest shares stay live up to the return; an earlier form that
     reused the first part's temporaries after it was slower still) and saves stage 1 of one rollout much more
-    (measured, BENCHMARKS.md). ``JM_ONE_BODY`` (prelude) stops GCC cloning ``{name}_eval`` per constant argument.
-    Elsewhere: two separate blocks of :func:`kernel_source`. A comment records the operation counts
+    (measured, BENCHMARKS.md). ``JM_ONE_BODY`` (prelude) stops GCC cloning ``{name}_eval`` per constant argument;
+    :func:`~.c.build` compiles the result after the prelude.
+    Elsewhere: two separate block functions. A comment records the operation counts
     time_lanes_pay weighs: the xdot-only block's and every output's as one block.
     """
     names = {s: n for s, n in zip(arg_syms, arg_names, strict=True)}
