@@ -174,10 +174,23 @@ def _sym3_eigs(A):
     return lo, hi
 
 
-def extreme_singular_values(M):
-    """(sigma_min, sigma_max) of a square 2x2 or 3x3 matrix."""
+def extreme_singular_values(M, first_column_orthogonal: bool = False):
+    """(sigma_min, sigma_max) of a square 2x2 or 3x3 matrix.
+
+    ``first_column_orthogonal``: the caller knows (from the matrix's structure, not its values) that a 3x3 M's
+    first column is orthogonal to the other two. M^T M is then block-diagonal, its eigenvalues |m_1|^2 and
+    those of the other columns' 2x2 Gram matrix, and no cubic is solved: the general case's arccos and two
+    cosines were a tenth of the (nh,h) kinematic loop's RK4 step in the C kernel. The off-diagonal entries of
+    the first row are then not read, so a wrong claim gives wrong values: claim it only where a test checks it.
+    """
     A = M.T @ M
-    lo, hi = _sym2_eigs(A) if M.shape == (2, 2) else _sym3_eigs(A)
+    if M.shape == (2, 2):
+        lo, hi = _sym2_eigs(A)
+    elif first_column_orthogonal:
+        lo2, hi2 = _sym2_eigs(A[1:, 1:])
+        lo, hi = jnp.minimum(A[0, 0], lo2), jnp.maximum(A[0, 0], hi2)
+    else:
+        lo, hi = _sym3_eigs(A)
     return jnp.sqrt(jnp.maximum(lo, 0.0)), jnp.sqrt(jnp.maximum(hi, 0.0))
 
 

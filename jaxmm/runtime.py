@@ -182,13 +182,19 @@ def select_device(name: str):
 def persistent_compilation_cache(settings: Settings):
     """Keep XLA's compiled programs on disk (JAX's persistent compilation cache), so a rollout compiled
     once on this machine loads in about a second next time: the CLI's compiles are paid once per system,
-    mode and batch shape. ``settings.xla_cache`` names the directory; "0" turns it off."""
+    mode and batch shape. ``settings.xla_cache`` names the directory; "0" turns it off.
+
+    Every program is kept, however quickly it compiled (JAX's default keeps only those over 1 s): a CLI
+    process's compiles are mostly under a second each (a (nh,h) paper rollout's 0.8 s, its error signals',
+    the Frenet placement of a sweep's runs, a chunk function near 1 s) and together cost seconds per
+    process. Measured on a 2-core EPYC, warm `jaxmm simulate --system nhh`: 9.7-10.5 s with the 1 s
+    threshold (nothing of it cached), 6.2-8.6 s with none; the cache held 26 entries, 180 kB."""
     import jax
 
     if settings.xla_cache == "0" or jax.config.jax_compilation_cache_dir:
         return
     jax.config.update("jax_compilation_cache_dir", settings.xla_cache or str(settings.cache_dir / "xla"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def standard_dtype_promotion():

@@ -3,7 +3,8 @@
 - one XLA CPU host device per core (jaxmm.use_host_devices, before any JAX computation), so batches are split
   over the cores as in the CLI;
 - float64 everywhere (the project's default for correctness);
-- strict dtype promotion: an implicit int/float or float32/float64 mix is an error, not a silent cast.
+- strict dtype promotion: an implicit int/float or float32/float64 mix is an error, not a silent cast;
+- no persistent XLA compilation cache (the CLI's, JAXMM_XLA_CACHE=0) but where a test sets one up.
 """
 
 import os
@@ -11,6 +12,11 @@ import os
 import jax
 
 import jaxmm
+
+# The in-process CLI runs would otherwise turn on the persistent XLA cache for the whole test process (every
+# compile of the suite written to ~/.cache/jaxmm/xla, and results depending on what earlier runs left there);
+# tests/test_cli.py checks the cache itself, in subprocesses with their own directories.
+os.environ["JAXMM_XLA_CACHE"] = "0"
 
 jaxmm.use_host_devices(int(os.environ["JAXMM_HOST_DEVICES"]) if os.environ.get("JAXMM_HOST_DEVICES") else None,
                        xla_flags=os.environ.get("XLA_FLAGS", ""))  # fmt: skip

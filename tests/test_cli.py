@@ -397,6 +397,39 @@ def test_console_script(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def test_the_persistent_cache_keeps_programs_that_compile_fast(tmp_path):
+    """The CLI's persistent XLA cache keeps every program, not only JAX's default of those compiling over 1 s:
+    most of a CLI process's compiles take under a second each (a paper rollout's about 0.8 s)."""
+    cache = tmp_path / "xla"
+    code = ("import jax\nfrom jaxmm.runtime import Settings, persistent_compilation_cache\n"
+            f"persistent_compilation_cache(Settings(xla_cache={str(cache)!r}))\n"
+            "def quick(x):\n    return x * 2.0 + 1.0\n"
+            "print(float(jax.jit(quick)(3.0)))\n")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.split()[-1] == "7.0", proc.stderr[-2000:]
+    assert [p.name for p in cache.iterdir() if p.name.startswith("jit_quick")], sorted(os.listdir(cache))
+
+
+@pytest.mark.slow
+def test_a_warm_xla_cache_gives_the_same_rollout(tmp_path):
+    """Two ``jaxmm simulate`` processes sharing an XLA cache: the second loads every program the first compiled
+    (the rollout's C-kernel custom call included; it writes no new entry) and writes the same trajectory, bit
+    for bit."""
+    env = dict(os.environ, JAXMM_XLA_CACHE=str(tmp_path / "xla"))
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        argv = [sys.executable, "-m", "jaxmm.cli", "simulate", "--system", "nhh", "--t-final", "0.2", "--out", str(out)]
+        proc = subprocess.run([*argv, "-q"], capture_output=True, text=True, timeout=300, env=env)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        runs.append((load_npz(out / "trajectory.npz"), sorted(os.listdir(tmp_path / "xla"))))
+    (first, entries), (second, entries_after) = runs
+    assert any(e.startswith("jit__batched") for e in entries), entries  # the rollout itself was kept
+    assert entries_after == entries
+    for k in ("state", "tau", "lyapunov"):
+        np.testing.assert_array_equal(first[k], second[k])
+
+
 def test_core_does_not_import_matplotlib():
     code = "import sys, jaxmm, jaxmm.cli; sys.exit(1 if 'matplotlib' in sys.modules else 0)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -10,6 +10,7 @@ point-mass Jacobians and angular-rate rows instead, so agreement is a real check
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -626,3 +627,39 @@ def test_closed_form_K_l_matches_autodiff_near_paper_pose(dq, psi):
     np.testing.assert_allclose(xi, xi_ref, rtol=0, atol=1e-12)
     np.testing.assert_allclose(K, K_ref, rtol=0, atol=1e-12)
     np.testing.assert_allclose(fr.c, -4.0, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=80, deadline=None, derandomize=True)
+@given(q_r=_vec(3, -3.0, 3.0), l2=st.floats(0.05, 1.0), l3=st.floats(0.05, 1.0))
+def test_rtr_jacobian_first_column_orthogonal_and_its_conditioning(q_r, l2, l3):
+    """The (nh,h) loop computes rcond(J) and ||J|| from J^T J's two blocks (th1's column orthogonal to the
+    others: jaxmm.systems.nhh): the structure holds at any pose and arm, and the values equal an SVD's."""
+    from jaxmm.systems.base import conditioning
+
+    P = dataclasses.replace(jaxmm.NHH.Params(), l2=l2, l3=l3)
+    J = np.asarray(jax.jacfwd(jaxmm.NHH.mechanism.end_effector)(jnp.asarray(q_r), P))
+    scale = float(np.sum(J**2))
+    assert abs(J[:, 0] @ J[:, 1]) <= 1e-15 * scale and abs(J[:, 0] @ J[:, 2]) <= 1e-15 * scale
+    s = np.linalg.svd(J, compute_uv=False)
+    # Tolerances on the eigenvalues of J^T J (sigma^2), relative to the largest: the blocks' formulas round like
+    # any quadratic's (measured <= 2e-15 on 2000 random poses); the general cubic's arccos loses more (5e-12).
+    for claim, tol in ((True, 1e-14), (False, 1e-11)):
+        rcond, norm = (float(v) for v in conditioning(jnp.asarray(J), first_column_orthogonal=claim))
+        assert abs(norm**2 - s[0] ** 2) <= tol * s[0] ** 2
+        assert abs((rcond * norm) ** 2 - s[-1] ** 2) <= tol * s[0] ** 2
+
+
+def test_rtr_jacobian_at_the_paper_pose_matches_the_model_reference():
+    """docs/model.md section 1: at the paper pose the eigenvalues of J J^T are 0.0297, 0.16 (= R^2, th1's block)
+    and 1.0103; rcond(J) and ||J|| follow from them."""
+    from jaxmm.systems.base import conditioning
+
+    q_r = jnp.asarray(jaxmm.NHH.paper_state()[3:6])
+    P = jaxmm.NHH.Params()
+    J = jax.jacfwd(jaxmm.NHH.mechanism.end_effector)(q_r, P)
+    np.testing.assert_allclose(np.linalg.eigvalsh(np.asarray(J @ J.T)), [0.0297, 0.16, 1.0103], atol=5e-5)
+    R = P.l2 + P.l3 * np.cos(float(q_r[2]))
+    assert float((J.T @ J)[0, 0]) == pytest.approx(R**2, rel=1e-15) and R**2 == pytest.approx(0.16, abs=1e-12)
+    rcond, norm = conditioning(J, first_column_orthogonal=True)
+    assert float(norm) == pytest.approx(np.sqrt(1.0103), abs=3e-5)
+    assert float(rcond) == pytest.approx(np.sqrt(0.0297 / 1.0103), abs=1e-4)

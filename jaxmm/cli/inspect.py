@@ -135,12 +135,14 @@ def _values_text(vals) -> str:
 
 
 def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False, save_dt: float = 0.01,
-                    command=None, sims: dict | None = None, only_figures=None) -> dict:  # fmt: skip
+                    command=None, sims: dict | None = None, only_figures=None, results=None) -> dict:  # fmt: skip
     """Re-run the rollout of the sweep in ``sweep_dir`` at ``at`` ({key: value}) and write it into ``out``
     (see the module docstring); returns :func:`jaxmm.cli.simulate.write_run`'s result plus ``at`` (the
     coordinates used), ``notes``, ``stored`` (the store's metrics of that run) and ``agrees``. ``sims``: a
     cache of Simulators by step across calls on one sweep (one compilation for several rollouts);
-    ``only_figures``: draw only these figures (default: every one ``jaxmm simulate`` draws)."""
+    ``only_figures``: draw only these figures (default: every one ``jaxmm simulate`` draws); ``results``: the
+    sweep's Dataset already opened (:func:`~jaxmm.studies.sweep.store.open_results`; a quarter of a second per
+    opening of a 64 x 64 store, paid once for a report's several rollouts)."""
     import numpy as np
 
     from ..io import json_safe
@@ -153,7 +155,7 @@ def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False,
     store = SweepStore.open(sweep_dir)
     spec = store.spec
     pos, notes = locate(spec, at, exact)
-    ds = open_results(sweep_dir, allow_incomplete=True)
+    ds = open_results(sweep_dir, allow_incomplete=True) if results is None else results
     sel = dict(zip(ds["outcome"].dims, pos, strict=True))
     here = ds.isel(sel)
     if int(here["outcome"]) == NO_OUTCOME:

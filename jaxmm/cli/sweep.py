@@ -254,7 +254,7 @@ def rerun_representatives(ds, out: Path, ctx) -> list:
         cmd = inspect_command(str(out), p["at"]).split()
         try:
             r = inspect_rollout(
-                out, p["at"], d, quiet, exact=True, command=cmd, sims=sims, only_figures=("errors.png",)
+                out, p["at"], d, quiet, exact=True, command=cmd, sims=sims, only_figures=("errors.png",), results=ds
             )  # the rest: the command, when wanted (8 s each)
         except InputError as exc:  # the report then lists this one's command instead of its figure
             ctx.say(f"representative rollout {p['name']} not re-run: {exc}")

@@ -99,9 +99,10 @@ def measurement_error(sensor: Sensor, step):
     return sensor.bias + sensor.sigma * jax.random.normal(key, sensor.sigma.shape, sensor.sigma.dtype)
 
 
-def conditioning(M):
-    """(rcond, spectral norm) of a 2x2 or 3x3 matrix, in closed form."""
-    lo, hi = extreme_singular_values(M)
+def conditioning(M, first_column_orthogonal: bool = False):
+    """(rcond, spectral norm) of a 2x2 or 3x3 matrix, in closed form (``first_column_orthogonal``: see
+    :func:`jaxmm.linalg.extreme_singular_values`)."""
+    lo, hi = extreme_singular_values(M, first_column_orthogonal)
     return lo / hi, hi
 
 

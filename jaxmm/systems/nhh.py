@@ -96,7 +96,9 @@ class _NHH(System):
         s, sdot = c[0], c[1]
         e_p, J = self.arm_errors(q[3:6], s, nominal, task)
         sddot = path_acceleration(s, sdot, e_p, task.arm_path, task.s_max, task.gamma, g.Kd, g.Km, g.K2)
-        rcond, norm = conditioning(J)
+        # th1 turns the arm about Z_b: its column of J is horizontal and tangential, orthogonal to th2's
+        # (vertical) and th3's (in the vertical plane through the arm); tests/test_models.py checks it
+        rcond, norm = conditioning(J, first_column_orthogonal=True)
         e_s = s - task.s_max
         info = dict(
             # a start requested outside the Frenet chart (task.start_margin <= 0) is flagged from step 0
