@@ -169,25 +169,26 @@ def steps_source(name: str, rhs: str, upd: str, rhs_in_shapes, rhs_out_shapes, u
     (xdot, info leaves...)) and ``{upd}`` (the summaries' update: arguments (acc leaves..., step, x, info
     leaves..., dt, t_tail), outputs the acc leaves).
 
-    The kernel's arguments are (x, acc leaves..., step, args leaves..., dt, t_tail, n, n_intervals); its results
-    (x after the intervals, acc leaves..., xs (m_rows, n_x), taus (m_rows, n_tau)). ``info``'s first leaf must be
-    the applied torque. ``time_lanes``: compile the single-rollout path that carries consecutive steps in the
-    lanes (:func:`time_lanes_pay`).
+    The kernel's arguments are (x, acc (n_acc,): the acc leaves packed, step, args leaves..., dt, t_tail, n,
+    n_intervals); its results (x after the intervals, acc (n_acc,), xs (m_rows, n_x), taus (m_rows, n_tau)).
+    ``info``'s first leaf must be the applied torque. ``time_lanes``: compile the single-rollout path that
+    carries consecutive steps in the lanes (:func:`time_lanes_pay`).
     """
     n_x = _size(rhs_in_shapes[0])
     n_args = sum(_size(sh) for sh in rhs_in_shapes[1:])
     n_rhs_out = sum(_size(sh) for sh in rhs_out_shapes)
     n_info = n_rhs_out - n_x
     n_acc = sum(_size(sh) for sh in upd_out_shapes)
-    acc_shapes = list(upd_out_shapes)
     if sum(_size(sh) for sh in upd_in_shapes) != n_acc + 1 + n_x + n_info + 2:
         raise ValueError(f"{upd}: its arguments are not (acc, step, x, info, dt, t_tail) of {rhs}")
     n_tau = _size(rhs_out_shapes[1])
     block = _STEPS.substitute(name=name, n_x=n_x, n_acc=n_acc, n_args=n_args, n_rhs_out=n_rhs_out, n_info=n_info,
                               tau_offset=n_x, n_tau=n_tau, m_rows=m_rows, rhs=rhs, upd=upd,
                               time_lanes=int(time_lanes))  # fmt: skip
-    in_shapes = [rhs_in_shapes[0], *acc_shapes, (), *rhs_in_shapes[1:], (), (), (), ()]
-    out_shapes = [rhs_in_shapes[0], *acc_shapes, (m_rows, n_x), (m_rows, n_tau)]
+    # The accumulator travels as ONE operand of n_acc doubles (its leaves packed in order: the same layout in the
+    # kernel's input vector as leaf by leaf), so that a loop of calls carries one buffer for it, not one per leaf.
+    in_shapes = [rhs_in_shapes[0], (n_acc,), (), *rhs_in_shapes[1:], (), (), (), ()]
+    out_shapes = [rhs_in_shapes[0], (n_acc,), (m_rows, n_x), (m_rows, n_tau)]
     n_in = n_x + n_acc + 1 + n_args + 4
     return block + ffi_handler(name, n_in, n_x + n_acc + m_rows * (n_x + n_tau), in_shapes, out_shapes)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import math
 from pathlib import Path
 
 import jax
@@ -150,31 +151,33 @@ class StepsKernel:
         """How many RK4 steps this process's calls took through the single-rollout path's lanes."""
         return int(self._global(ctypes.c_int64, "lane_steps").value)
 
-    def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference):
+    def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference, acc_like):
         """``n_intervals`` (<= m_rows, may be traced) save intervals of ``n`` (static) steps from ``x``.
 
-        Returns (x after them, acc after folding every step's start, xs (m_rows, n_x): x at each interval's
-        start, taus (m_rows, n_tau): the torque there; rows past n_intervals are zero). ``args`` are the rhs
-        form's arguments after the state; ``acc`` the update's accumulator pytree (its int32 leaves travel as
-        doubles). ``reference(x, acc, step, args, dt, t_tail, n_intervals)`` computes the same in JAX: its JVP
-        is this function's.
+        ``acc``: the update's accumulator packed (:func:`pack_acc`: (n_acc,) float64, its int32 leaves held
+        exactly), so that a loop of calls carries it in one buffer (leaf by leaf, XLA's loop copied and
+        converted each leaf around every call); ``acc_like``: the accumulator pytree (values or shape
+        structs), for :func:`unpack_acc`. Returns (x after them, acc (packed) after folding every step's
+        start, xs (m_rows, n_x): x at each interval's start, taus (m_rows, n_tau): the torque there; rows past
+        n_intervals are zero). ``args`` are the rhs form's arguments after the state. ``reference(x, acc, step,
+        args, dt, t_tail, n_intervals)`` computes the same in JAX with the accumulator as a pytree: its JVP is
+        this function's.
         """
-        acc_leaves, acc_tree = jax.tree_util.tree_flatten(acc)
         arg_leaves, args_tree = jax.tree_util.tree_flatten(args)
-        n_acc, n_args = len(acc_leaves), len(arg_leaves)
-        dtypes = [jnp.result_type(a) for a in acc_leaves]
+        n_args = len(arg_leaves)
+        n_acc = sum(math.prod(sh) for sh in self.upd.out_shapes)
         n_x, n_tau = self.rhs.in_shapes[0][0], self.rhs.out_shapes[1][0]
-        shapes = [(n_x,), *[jnp.shape(a) for a in acc_leaves], (self.m_rows, n_x), (self.m_rows, n_tau)]
+        shapes = [(n_x,), (n_acc,), (self.m_rows, n_x), (self.m_rows, n_tau)]
         call = jax.ffi.ffi_call(self.target, [jax.ShapeDtypeStruct(s, jnp.float64) for s in shapes],
                                 vmap_method="expand_dims")  # fmt: skip
 
         def jax_leaves(*ls):
-            x_, a_, st_ = ls[0], ls[1 : 1 + n_acc], ls[1 + n_acc]
-            ar_ = jax.tree_util.tree_unflatten(args_tree, ls[2 + n_acc : 2 + n_acc + n_args])
-            dt_, tt_, ni_ = ls[2 + n_acc + n_args :]
-            a_ = jax.tree_util.tree_unflatten(acc_tree, [v.astype(d) for v, d in zip(a_, dtypes, strict=True)])
-            xe, ae, xs, taus = reference(x_, a_, st_.astype(jnp.int32), ar_, dt_, tt_, ni_.astype(jnp.int32))
-            return (xe, *[v.astype(jnp.float64) for v in jax.tree_util.tree_leaves(ae)], xs, taus)
+            x_, a_, st_ = ls[0], ls[1], ls[2]
+            ar_ = jax.tree_util.tree_unflatten(args_tree, ls[3 : 3 + n_args])
+            dt_, tt_, ni_ = ls[3 + n_args :]
+            xe, ae, xs, taus = reference(x_, unpack_acc(a_, acc_like), st_.astype(jnp.int32), ar_, dt_, tt_,
+                                         ni_.astype(jnp.int32))  # fmt: skip
+            return xe, pack_acc(ae), xs, taus
 
         @jax.custom_jvp
         def f(*ls):
@@ -183,11 +186,26 @@ class StepsKernel:
 
         f.defjvp(lambda primals, tangents: (f(*primals), jax.jvp(jax_leaves, primals, tangents)[1]))
         f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
-        ins = [f64(x), *map(f64, acc_leaves), f64(step), *map(f64, arg_leaves), f64(dt), f64(t_tail),
-               f64(n_intervals)]  # fmt: skip
-        outs = f(*ins)
-        acc_out = [v.astype(d) for v, d in zip(outs[1 : 1 + n_acc], dtypes, strict=True)]
-        return outs[0], jax.tree_util.tree_unflatten(acc_tree, acc_out), outs[-2], outs[-1]
+        ins = [f64(x), f64(acc), f64(step), *map(f64, arg_leaves), f64(dt), f64(t_tail), f64(n_intervals)]
+        return tuple(f(*ins))
+
+
+def pack_acc(acc) -> jax.Array:
+    """An accumulator pytree as one float64 vector: its leaves raveled, in order (int32 leaves, step indices and
+    counts below 2^53, held exactly). The multi-step kernels take and return it so (:class:`StepsKernel`)."""
+    return jnp.concatenate([jnp.ravel(jnp.asarray(v).astype(jnp.float64)) for v in jax.tree_util.tree_leaves(acc)])
+
+
+def unpack_acc(flat, like):
+    """:func:`pack_acc`'s inverse: ``like`` gives the pytree's structure, shapes and dtypes (values or shape
+    structs)."""
+    leaves, tree = jax.tree_util.tree_flatten(like)
+    out, i = [], 0
+    for v in leaves:
+        k = math.prod(jnp.shape(v))
+        out.append(flat[i : i + k].reshape(jnp.shape(v)).astype(v.dtype))
+        i += k
+    return jax.tree_util.tree_unflatten(tree, out)
 
 
 def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, rows=(1,)):
