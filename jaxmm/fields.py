@@ -158,8 +158,8 @@ STEPS_ROWS = 64  # save intervals per multi-step kernel call when a trajectory i
 def _steps_method(cf, kernels, summary, exact_model):
     """The multi-step field method (``VectorField.steps``) of the C closed form ``cf`` on ``kernels`` ({rows:
     StepsKernel}), for ``summary``: one kernel for one save interval per call (sweeps save only the end state)
-    and one for up to STEPS_ROWS intervals (trajectories: XLA's per-call cost, about 15 us, is then paid once
-    per STEPS_ROWS save points)."""
+    and one for up to STEPS_ROWS intervals (trajectories: XLA's per-call cost is then paid once per STEPS_ROWS
+    save points). The accumulator travels packed (``steps.pack``/``steps.unpack``: one buffer through the loop)."""
     from .fastpath import namespaces
     from .fastpath.ffi import pack_acc, unpack_acc
 

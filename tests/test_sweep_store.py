@@ -108,7 +108,10 @@ def test_interrupted_sweep_resumes_to_the_same_store(nhnh_sweep, tmp_path, monke
     assert f"interrupted: 2 of {n} chunks written" in err and "--resume" in err
     # one chunk in flight per host device (jaxmm.host_devices): with two, chunk 3 may be computing too
     assert {0, 1, 2} <= set(count_chunks) <= set(range(2 + len(jax.devices())))
-    assert marker_indices(out) == {0, 1} and not (out / "COMPLETE").exists()
+    # Chunks are written as they finish, so with two devices the two written may be 0 and 2 (chunk 1's device
+    # slower, e.g. still compiling): the store holds exactly those, and the resume computes exactly the others.
+    written = set(writes[:2])
+    assert marker_indices(out) == written and not (out / "COMPLETE").exists()
     with pytest.raises(InputError, match="incomplete"):
         open_results(out)
 
@@ -116,7 +119,7 @@ def test_interrupted_sweep_resumes_to_the_same_store(nhnh_sweep, tmp_path, monke
     count_chunks.clear()
     rc, _, err = sweep_cli(spec_path, out, "--resume")
     assert rc == 0, err
-    assert count_chunks == [2, 3], "finished chunks were recomputed, or missing ones skipped"
+    assert sorted(count_chunks) == sorted(set(range(n)) - written), "finished chunks recomputed or missing skipped"
     assert (out / "COMPLETE").exists()
     assert_same_results(open_results(out), nhnh_sweep["ds"])
 
