@@ -180,8 +180,10 @@ def extreme_singular_values(M, first_column_orthogonal: bool = False):
     ``first_column_orthogonal``: the caller knows (from the matrix's structure, not its values) that a 3x3 M's
     first column is orthogonal to the other two. M^T M is then block-diagonal, its eigenvalues |m_1|^2 and
     those of the other columns' 2x2 Gram matrix, and no cubic is solved: the general case's arccos and two
-    cosines were a tenth of the (nh,h) kinematic loop's RK4 step in the C kernel. The off-diagonal entries of
-    the first row are then not read, so a wrong claim gives wrong values: claim it only where a test checks it.
+    cosines cost about 7 % of a batch's (nh,h) kinematic RK4 step in the C kernel (BENCHMARKS.md, session 9),
+    and it rounds less (the blocks' values within 2e-15 of sigma_max^2, the cubic's 5e-12). The off-diagonal
+    entries of the first row are then not read, so a wrong claim gives wrong values: claim it only where a test
+    checks it.
     """
     A = M.T @ M
     if M.shape == (2, 2):
