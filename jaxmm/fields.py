@@ -161,7 +161,6 @@ def _steps_method(cf, kernels, summary, exact_model):
     and one for up to STEPS_ROWS intervals (trajectories: XLA's per-call cost is then paid once per STEPS_ROWS
     save points). The accumulator travels packed (``steps.pack``/``steps.unpack``: one buffer through the loop)."""
     from .fastpath import namespaces
-    from .fastpath.ffi import pack_acc, unpack_acc
 
     cfg, singular_tol, frenet_tol = summary
 
@@ -185,15 +184,16 @@ def _steps_method(cf, kernels, summary, exact_model):
         (xe, ae, _), (xs, taus) = jax.lax.scan(interval, (x, acc, step), jnp.arange(m, dtype=jnp.int32))
         return xe, ae, xs, taus
 
-    def steps(x, acc, step, args, dt, t_tail, n, n_intervals, m, *, acc_like):
+    def steps(x, acc, step, args, dt, t_tail, n, n_intervals, m):
         g, p, nom, t = args
         form_args = (g, nom, t) if exact_model else (g, p, nom, t)
         ref = lambda *a: reference(*a, n, m)  # noqa: E731
-        return kernels[m](x, acc, step, form_args, dt, t_tail, n, n_intervals, reference=ref, acc_like=acc_like)
+        return kernels[m](x, acc, step, form_args, dt, t_tail, n, n_intervals, reference=ref)
 
     steps.rows = tuple(kernels)
     steps.kernels = kernels  # {rows: StepsKernel}
-    steps.pack, steps.unpack = pack_acc, unpack_acc  # the accumulator as the kernels carry it
+    any_kernel = next(iter(kernels.values()))  # every one shares the update form, so its packing
+    steps.pack, steps.unpack = any_kernel.pack, any_kernel.unpack  # the accumulator as the kernels carry it
     return steps
 
 

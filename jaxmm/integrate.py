@@ -33,13 +33,13 @@ class VectorField:
     plant, nominal, task)). ``rate(x, args) -> xdot``, if given, must equal ``fn(x, args)[0]``
     (RK4's stages 2-4 call it: a kernel that computes xdot alone). ``step(x, dt, args) ->
     (x_next, info at x)``, if given, is one classical RK4 step equal to :func:`rk4_step` on
-    ``fn`` to rounding (a fused kernel). ``steps(x, acc, step, args, dt, t_tail, n, n_intervals, m, *,
-    acc_like) -> (x after, acc, xs (m, n_x), taus (m, n_tau))``, if given, runs ``n_intervals`` (<= m; m one of
+    ``fn`` to rounding (a fused kernel). ``steps(x, acc, step, args, dt, t_tail, n, n_intervals, m) -> (x
+    after, acc, xs (m, n_x), taus (m, n_tau))``, if given, runs ``n_intervals`` (<= m; m one of
     ``steps.rows``) save intervals of ``n`` such steps with :func:`jaxmm.summaries.update` folded in after each
     step's first stage, in one kernel call, returning each interval's start state and torque (rows past
     n_intervals zero), for the summary settings ``steps_config`` = (SummaryConfig, singular_tol, frenet_tol)
-    only; ``acc`` is the accumulator packed by ``steps.pack`` (``steps.unpack(acc, acc_like)`` gives the
-    pytree back). ``kind`` says what it is (recorded with results).
+    only; ``acc`` is the accumulator packed by ``steps.pack`` (``steps.unpack`` gives the pytree back). ``kind``
+    says what it is (recorded with results).
     """
 
     fn: Callable
@@ -133,7 +133,7 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
         def calls(carry, j):
             x, acc, k = carry
             n_int = jnp.minimum(m, n_save - j * m).astype(jnp.int32)
-            x_end, acc, xs_j, taus_j = field.steps(x, acc, k, args, dt, t_tail, save_every, n_int, m, acc_like=acc0)
+            x_end, acc, xs_j, taus_j = field.steps(x, acc, k, args, dt, t_tail, save_every, n_int, m)
             return (x_end, acc, k + n_int * save_every), (xs_j, taus_j)
 
         # The accumulator crosses the loop packed in one float64 vector: carried leaf by leaf, each call cost
@@ -141,7 +141,7 @@ def rollout(field: VectorField, x0, args, *, dt, n_save, save_every, singular_to
         (xT, acc, k), (xs, taus) = jax.lax.scan(
             calls, (x0, field.steps.pack(acc0), jnp.array(0, jnp.int32)), jnp.arange(n_calls, dtype=jnp.int32)
         )
-        acc = field.steps.unpack(acc, acc0)
+        acc = field.steps.unpack(acc)
         xs, taus = xs.reshape(-1, xs.shape[-1])[:n_save], taus.reshape(-1, taus.shape[-1])[:n_save]
     else:
         (xT, acc, k), (xs, taus) = jax.lax.scan(block, (x0, acc0, jnp.array(0, jnp.int32)), None, length=n_save)

@@ -151,17 +151,32 @@ class StepsKernel:
         """How many RK4 steps this process's calls took through the single-rollout path's lanes."""
         return int(self._global(ctypes.c_int64, "lane_steps").value)
 
-    def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference, acc_like):
+    def pack(self, acc) -> jax.Array:
+        """The update's accumulator pytree as the kernel takes it: one (n_acc,) float64 vector, the leaves raveled
+        in order (int32 counters and step indices held exactly). Hand-written, not jax.flatten_util.ravel_pytree,
+        which promotes the int32 leaves implicitly (an error under strict dtype promotion)."""
+        leaves = jax.tree_util.tree_leaves(acc)
+        return jnp.concatenate([jnp.ravel(jnp.asarray(v).astype(jnp.float64)) for v in leaves])
+
+    def unpack(self, flat):
+        """:meth:`pack`'s inverse: the accumulator pytree (structure and dtypes of the update form's outputs)."""
+        leaves, tree = jax.tree_util.tree_flatten(self.upd.out_struct)
+        out, i = [], 0
+        for v in leaves:
+            k = math.prod(v.shape)
+            out.append(flat[i : i + k].reshape(v.shape).astype(v.dtype))
+            i += k
+        return jax.tree_util.tree_unflatten(tree, out)
+
+    def __call__(self, x, acc, step, args, dt, t_tail, n: int, n_intervals, *, reference):
         """``n_intervals`` (<= m_rows, may be traced) save intervals of ``n`` (static) steps from ``x``.
 
-        ``acc``: the update's accumulator packed (:func:`pack_acc`: (n_acc,) float64, its int32 leaves held
-        exactly), so that a loop of calls carries it in one buffer (leaf by leaf, XLA's loop copied and
-        converted each leaf around every call); ``acc_like``: the accumulator pytree (values or shape
-        structs), for :func:`unpack_acc`. Returns (x after them, acc (packed) after folding every step's
-        start, xs (m_rows, n_x): x at each interval's start, taus (m_rows, n_tau): the torque there; rows past
-        n_intervals are zero). ``args`` are the rhs form's arguments after the state. ``reference(x, acc, step,
-        args, dt, t_tail, n_intervals)`` computes the same in JAX with the accumulator as a pytree: its JVP is
-        this function's.
+        ``acc``: the update's accumulator packed (:meth:`pack`), so that a loop of calls carries it in one buffer
+        (leaf by leaf, XLA's loop copied and converted each leaf around every call). Returns (x after them, acc
+        (packed) after folding every step's start, xs (m_rows, n_x): x at each interval's start, taus (m_rows,
+        n_tau): the torque there; rows past n_intervals are zero). ``args`` are the rhs form's arguments after the
+        state. ``reference(x, acc, step, args, dt, t_tail, n_intervals)`` computes the same in JAX with the
+        accumulator as a pytree: its JVP is this function's.
         """
         arg_leaves, args_tree = jax.tree_util.tree_flatten(args)
         n_args = len(arg_leaves)
@@ -175,9 +190,9 @@ class StepsKernel:
             x_, a_, st_ = ls[0], ls[1], ls[2]
             ar_ = jax.tree_util.tree_unflatten(args_tree, ls[3 : 3 + n_args])
             dt_, tt_, ni_ = ls[3 + n_args :]
-            xe, ae, xs, taus = reference(x_, unpack_acc(a_, acc_like), st_.astype(jnp.int32), ar_, dt_, tt_,
+            xe, ae, xs, taus = reference(x_, self.unpack(a_), st_.astype(jnp.int32), ar_, dt_, tt_,
                                          ni_.astype(jnp.int32))  # fmt: skip
-            return xe, pack_acc(ae), xs, taus
+            return xe, self.pack(ae), xs, taus
 
         @jax.custom_jvp
         def f(*ls):
@@ -188,24 +203,6 @@ class StepsKernel:
         f64 = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
         ins = [f64(x), f64(acc), f64(step), *map(f64, arg_leaves), f64(dt), f64(t_tail), f64(n_intervals)]
         return tuple(f(*ins))
-
-
-def pack_acc(acc) -> jax.Array:
-    """An accumulator pytree as one float64 vector: its leaves raveled, in order (int32 leaves, step indices and
-    counts below 2^53, held exactly). The multi-step kernels take and return it so (:class:`StepsKernel`)."""
-    return jnp.concatenate([jnp.ravel(jnp.asarray(v).astype(jnp.float64)) for v in jax.tree_util.tree_leaves(acc)])
-
-
-def unpack_acc(flat, like):
-    """:func:`pack_acc`'s inverse: ``like`` gives the pytree's structure, shapes and dtypes (values or shape
-    structs)."""
-    leaves, tree = jax.tree_util.tree_flatten(like)
-    out, i = [], 0
-    for v in leaves:
-        k = math.prod(jnp.shape(v))
-        out.append(flat[i : i + k].reshape(jnp.shape(v)).astype(v.dtype))
-        i += k
-    return jax.tree_util.tree_unflatten(tree, out)
 
 
 def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, rows=(1,)):
