@@ -10,7 +10,9 @@ parameters and paths; exact model; :func:`jaxmm.fields.closed_form_of`, :func:`j
 generate the multi-step kernel (:func:`jaxmm.fastpath.c.steps_source`, 64 save intervals per call, the
 single-rollout path where :func:`jaxmm.fastpath.c.time_lanes_pay` says it pays) and append a ``main`` that calls
 it 32 times for 64 intervals of 10 steps at dt = 1e-3 (20 480 RK4 steps from the paper start, the state carried
-from call to call), best of 7, compiled with the kernels' own flags (``-shared -fPIC`` dropped). Two programs:
+from call to call), best of 7, compiled with the flags of the product's library of that loop
+(``jaxmm.fastpath.c._FLAGS``, ``-shared -fPIC`` dropped, plus those :func:`jaxmm.fastpath.c.build_tuned` chose
+here). Two programs:
 ``one``, one rollout in every lane (a batch of 1 as the handler pads it), and ``block``, BLK rollouts that differ
 in the last digits (the standard path, as in a large batch). Reported: us per RK4 step of the whole block.
 
@@ -76,7 +78,7 @@ def build(configs, directory):
     import jaxmm
     from jaxmm import fields
     from jaxmm import summaries as summ
-    from jaxmm.fastpath import c
+    from jaxmm.fastpath import c, ffi
 
     settings = jaxmm.Settings.from_env()
     cc = c.compiler(settings.cc)
@@ -89,6 +91,9 @@ def build(configs, directory):
         info = jax.eval_shape(lambda *a, cf=cf: cf(*a), x0, g, p, t)[1]
         upd = fields.summary_update_form(int(x0.size), info, (summ.SummaryConfig(), 1e-6, 0.0), settings)
         lanes = c.time_lanes_pay(cf.c_source, cf.name)
+        # the flags the product's library of this loop took here (compiler flags chosen by timing; older trees: none)
+        product, _ = ffi.build_with_steps(cf, upd, settings.closed_form_dir, settings.cc, (1, fields.STEPS_ROWS))
+        extra = list(getattr(product, "flags", ()))
         kernel = c.steps_source("K", cf.name, upd.name, cf.in_shapes, cf.out_shapes, upd.in_shapes, upd.out_shapes,
                                 64, time_lanes=lanes)  # fmt: skip
         src = cf.c_source + upd.c_source + kernel
@@ -101,7 +106,7 @@ def build(configs, directory):
             exe = os.path.join(directory, f"{system_name}_{mode}_{kind}")
             with open(exe + ".c", "w") as f:
                 f.write(c.PRELUDE_HEADER + src + main)
-            subprocess.run([*cc.split(), *flags, f"-I{jax.ffi.include_dir()}", exe + ".c", "-o", exe, "-lm"],
+            subprocess.run([*cc.split(), *flags, *extra, f"-I{jax.ffi.include_dir()}", exe + ".c", "-o", exe, "-lm"],
                            check=True)  # fmt: skip
             exes[f"{system_name} {mode} {kind}"] = exe
     return exes

@@ -427,3 +427,57 @@ def test_lane_width_is_chosen_by_timing_where_the_cpu_offers_several(tmp_path, m
     got = jax.vmap(build_kernels(form, tmp_path))(x)
     np.testing.assert_allclose(got[0], f(x)[0], rtol=1e-14, atol=1e-15)
     assert C.lane_widths("flags : fpu sse2 avx2") == (4,) and C.lane_widths("Features : neon") == (2, 4)
+
+
+def test_a_flag_set_is_kept_only_when_clearly_faster():
+    """pick_flags: the fastest candidate, unless it beats _FLAGS alone (candidate 0) by less than FLAGS_MARGIN."""
+    m = C.FLAGS_MARGIN
+    assert C.pick_flags([1.0, 0.5 * (1.0 + m)]) == 0  # faster, inside the margin: noise must not flip a memo
+    assert C.pick_flags([1.0, 0.99 * m]) == 1
+    assert C.pick_flags([1.0, 1.3]) == 0 and C.pick_flags([1.0, 0.95 * m, 0.9 * m]) == 2
+
+
+@needs_c
+def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatch):
+    """A closed form with a fused step: every flag candidate built and its chain timed once per CPU, compiler and
+    source, the choice and the times remembered in flags.json; the next build reads it (no timing); a candidate
+    the compiler rejects leaves _FLAGS alone; the kernels give the function's numbers whichever was kept."""
+    f = lambda x: (jnp.sin(x) * x[::-1] - jnp.sqrt(x * x + 1.0),)  # noqa: E731  (a rate of x: a fused step)
+    form = codegen.closed_form(f, jnp.zeros(3), name="flags_probe")
+    assert form.has_step
+    kern = build_kernels(form, tmp_path)
+    memo = __import__("json").loads((tmp_path / "flags.json").read_text())
+    (entry,) = memo.values()
+    assert tuple(entry["extra"]) == kern.flags and kern.flags in C.FLAG_CANDIDATES
+    assert len(entry["chain_us"]) == len(C.FLAG_CANDIDATES) and min(entry["chain_us"]) > 0
+    assert kern.flags == C.FLAG_CANDIDATES[C.pick_flags(entry["chain_us"])]
+    monkeypatch.setattr(C, "pick_flags", lambda *a, **k: pytest.fail("timed again"))
+    assert build_kernels(form, tmp_path).flags == kern.flags
+    monkeypatch.undo()
+    monkeypatch.setattr(C, "FLAG_CANDIDATES", ((), ("-fno-such-option-jaxmm",)))
+    other = tmp_path / "rejected"
+    assert build_kernels(form, other).flags == () and not (other / "flags.json").exists()
+    monkeypatch.undo()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 3)))
+    np.testing.assert_allclose(jax.vmap(kern)(x)[0], jax.vmap(f)(x)[0], rtol=1e-14, atol=1e-15)
+
+
+@needs_c
+def test_the_flag_candidates_compute_the_same_bits(tmp_path):
+    """The candidates only schedule instructions: the (nh,h) kinematic loop's fused RK4 step (the loop where the
+    scheduling was measured to pay) built with each gives the same bits at 64 random states."""
+    S_ = jaxmm.NHH
+    g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
+    form = _form(S_, "kinematic", (S_.paper_state(), (g, p, p, task)))
+    libs = C._build_all(form.c_source, "flags_bits", tmp_path, SETTINGS.cc, C.BLK, C.FLAG_CANDIDATES)
+    assert len(set(libs)) == len(C.FLAG_CANDIDATES) >= 2
+    xs = _random_inputs(S_, 64, seed=11)
+    outs = []
+    for lib in libs:
+        kern = codegen.ffi.Kernels(form=form, targets={v: C.register(lib, f"{form.name}_{v}_ffi")
+                                                       for v in ("all", "first", "step")})  # fmt: skip
+        step = jax.jit(jax.vmap(lambda y, kern=kern: kern.step(1e-2, y, g, p, task, reference=None)))
+        outs.append([np.asarray(v) for v in jax.tree_util.tree_leaves(step(xs))])
+    for got in outs[1:]:
+        for a, b in zip(outs[0], got, strict=True):
+            assert a.tobytes() == b.tobytes()

@@ -49,7 +49,9 @@ with ``-O2 -march=native -fno-math-errno -fno-trapping-math
 -fassociative-math -fno-signed-zeros`` (see ``_FLAGS``: reassociation is
 measured and harmless) and no ``-ffinite-math-only``: NaN and infinity keep
 their IEEE meaning (the diagnostics rely on them). The vector width (BLK) is
-chosen for the CPU at run time (:func:`lane_widths`, :func:`choose_lanes`). Shared
+chosen for the CPU at run time (:func:`lane_widths`, :func:`choose_lanes`), and so are
+extra scheduling flags per closed loop (:func:`build_tuned`: timed, kept only where
+they pay; they change no result bit). Shared
 libraries are cached next to the generated Python
 (``Settings.closed_form_dir``), keyed by the source, the compiler command
 and the CPU, so a different machine never loads a library built for another
@@ -61,6 +63,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import importlib.resources
+import json
 import math
 import os
 import platform
@@ -255,35 +258,143 @@ class BuildError(RuntimeError):
     """No C compiler, or it failed (the message carries its output)."""
 
 
-def build(kernels: str, name: str, directory: Path, cc: str | None = None, blk: int = BLK) -> Path:
-    """Compile the prelude for ``blk`` lanes + ``kernels`` (of :mod:`jaxmm.fastpath.c_print`) into a shared library in
-    ``directory`` with the compiler :func:`compiler` finds for ``cc``, cached by the source, the compiler
-    command and the CPU."""
+def _target(kernels: str, name: str, directory: Path, cc: str | None, blk: int, extra=()) -> tuple[list, str, Path]:
+    """(compiler command, full source, library path) of :func:`build`."""
     import jax.ffi
 
     source = prelude_header(blk) + kernels
     cc = compiler(cc)
     if cc is None:
         raise BuildError("no C compiler found (set JAXMM_CC or CC)")
-    cmd = [*cc.split(), *_FLAGS, f"-I{jax.ffi.include_dir()}"]
+    cmd = [*cc.split(), *_FLAGS, *extra, f"-I{jax.ffi.include_dir()}"]
     key = hashlib.sha256(f"{source}\n{cmd}\n{_cpu_tag()}".encode()).hexdigest()[:16]
-    out = directory / f"{name}_{key}.so"
+    return cmd, source, directory / f"{name}_{key}.so"
+
+
+def build(kernels: str, name: str, directory: Path, cc: str | None = None, blk: int = BLK, extra=()) -> Path:
+    """Compile the prelude for ``blk`` lanes + ``kernels`` (of :mod:`jaxmm.fastpath.c_print`) into a shared library in
+    ``directory`` with the compiler :func:`compiler` finds for ``cc`` (``_FLAGS`` and ``extra``), cached by the
+    source, the compiler command and the CPU."""
+    return _build_all(kernels, name, directory, cc, blk, [extra])[0]
+
+
+def _build_all(kernels: str, name: str, directory: Path, cc, blk: int, extras) -> list[Path]:
+    """:func:`build` for each flag set of ``extras``, the missing libraries compiled at once (in parallel)."""
+    targets = [_target(kernels, name, directory, cc, blk, tuple(e)) for e in extras]
     with _LOCK:
-        if not out.exists():
-            _compile(cmd, source, name, directory, out)
-    return out
+        missing = list({out: (cmd, text, out) for cmd, text, out in targets if not out.exists()}.values())
+        if missing:
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                jobs = []
+                for i, (cmd, source, out) in enumerate(missing):
+                    src, lib = Path(tmp) / f"{name}_{i}.c", Path(tmp) / f"lib_{i}.so"
+                    src.write_text(source)
+                    proc = subprocess.Popen([*cmd, str(src), "-o", str(lib), "-lm"], stdout=subprocess.DEVNULL,
+                                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+                    jobs.append((cmd, proc, lib, out))
+                errors = [(cmd, proc.communicate()[1]) for cmd, proc, _, _ in jobs]
+                for (cmd, err), (_, proc, lib, out) in zip(errors, jobs, strict=True):
+                    if proc.returncode != 0:
+                        raise BuildError(f"{' '.join(cmd)} failed:\n{err[-4000:]}")
+                    os.replace(lib, out)  # atomic: a concurrent process sees the whole library or none
+    return [t[2] for t in targets]
 
 
-def _compile(cmd, source, name, directory: Path, out: Path):
-    directory.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        src = Path(tmp) / f"{name}.c"
-        src.write_text(source)
-        lib = Path(tmp) / "lib.so"
-        proc = subprocess.run([*cmd, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise BuildError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
-        os.replace(lib, out)  # atomic: a concurrent process sees the whole library or none
+# Compiler flags tried on top of _FLAGS for each closed loop's library, the fastest on this CPU kept
+# (:func:`build_tuned`): GCC's register-pressure-aware instruction scheduling before register allocation, which it
+# leaves off on x86. Scheduling only, the same operations: the same bits (tests/test_fast.py). Measured on an AMD
+# EPYC (znver3, gcc 12; steps_cost.py's programs, interleaved, BENCHMARKS.md session 10): (nh,h) kinematic 0.82-0.86
+# of the time, (nh,h) dynamic 0.94 (one rollout) and 1.07 (a batch), (nh,nh) 1.04-1.16. So it is timed per kernel
+# and CPU, not assumed. (Clang ignores the flags with a warning: it then times two equal builds and keeps _FLAGS.)
+FLAG_CANDIDATES = ((), ("-fschedule-insns", "-fsched-pressure"))
+FLAGS_MARGIN = 0.9  # another flag set is kept only when its chain runs in at most 0.9 of _FLAGS' time
+
+# The chain build_tuned times: RK4 steps of one block through the fused step block, each step's outputs fed back
+# into its state inputs (x + 1e-300 * x_new keeps the values while every step waits for the last, as a rollout's
+# steps do: the latency of the block's critical path counts, which the scheduling changes; a loop over independent
+# blocks would hide it). Exported in every tuned library (a few bytes).
+_CHAIN = r"""
+double jm_bench_chain(int64_t iters) {
+  vd in[${n_in}], out[${n_out}];
+  for (int i = 0; i < ${n_in}; i++) in[i] = VD(0.3 + 0.01 * i);
+  in[${n_in} - 1] = VD(1e-3);
+  for (int64_t it = 0; it < iters; it++) {
+    ${block}(in, out);
+    for (int i = 0; i < ${n_x}; i++) in[i] = in[i] + 1e-300 * out[i];
+  }
+  return out[0][0];
+}
+"""
+
+
+def pick_flags(times) -> int:
+    """Which of FLAG_CANDIDATES to keep, from their chain times (seconds, candidate 0 = _FLAGS alone): the fastest,
+    if it takes at most FLAGS_MARGIN of candidate 0's time (host noise must not flip a choice that is remembered),
+    else 0."""
+    best = min(range(len(times)), key=lambda i: times[i])
+    return best if times[best] <= FLAGS_MARGIN * times[0] else 0
+
+
+def _read_memo(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_memo(path: Path, key: str, value):
+    """Add ``key: value`` to the JSON memo at ``path`` (atomically; a read-only directory just forgets)."""
+    known = _read_memo(path)
+    known[key] = value
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(known, indent=1))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: int, step_block: str, n_in: int,
+                n_out: int, n_x: int) -> tuple[Path, tuple]:  # fmt: skip
+    """:func:`build` of ``kernels`` (plus the chain function ``jm_bench_chain`` of ``step_block``, a fused RK4 step
+    with ``n_in`` inputs, the last dt, ``n_out`` outputs, the state the first ``n_x`` of both) with the flags of
+    FLAG_CANDIDATES that run the chain fastest here (:func:`pick_flags`): every candidate compiled at once (the
+    cores are otherwise idle during a build: about one compile's wall time), each timed a few milliseconds, the
+    choice remembered in ``directory/flags.json`` per CPU, compiler and source (with the times, us per step of
+    the chain, for whoever wonders why). Returns (library, extra flags)."""
+    import ctypes as ct
+    import time
+
+    source = kernels + string.Template(_CHAIN).substitute(n_in=n_in, n_out=n_out, n_x=n_x, block=step_block)
+    key = f"{_cpu_tag()}:{compiler(cc)}:{name}:{hashlib.sha256(source.encode()).hexdigest()[:16]}:{blk}"
+    memo = directory / "flags.json"
+    known = _read_memo(memo)
+    entry = known.get(key)
+    extra = tuple(entry.get("extra", ())) if isinstance(entry, dict) else None
+    if extra in FLAG_CANDIDATES:  # remembered (and still a candidate)
+        return build(source, name, directory, cc, blk, extra), extra
+    try:
+        libs = _build_all(source, name, directory, cc, blk, FLAG_CANDIDATES)
+    except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
+        return build(source, name, directory, cc, blk), ()
+    fns = []
+    for lib in libs:
+        fn = ct.CDLL(str(lib)).jm_bench_chain
+        fn.argtypes, fn.restype = [ct.c_int64], ct.c_double
+        fn(50)
+        fns.append(fn)
+    times = [math.inf] * len(fns)
+    for r in range(7):  # in turns, minima: the host's noise meets both
+        for i in range(len(fns)) if r % 2 == 0 else reversed(range(len(fns))):
+            t0 = time.perf_counter()
+            fns[i](1000)
+            times[i] = min(times[i], time.perf_counter() - t0)
+    best = pick_flags(times)
+    _write_memo(memo, key, {"extra": list(FLAG_CANDIDATES[best]), "chain_us": [t / 1000 * 1e6 for t in times],
+                            "candidates": [list(e) for e in FLAG_CANDIDATES]})  # fmt: skip
+    return libs[best], FLAG_CANDIDATES[best]
 
 
 _BENCH = r"""
@@ -301,7 +412,6 @@ def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Pat
     the fastest of them on ``block`` (a block function of ``kernels`` with ``n_in`` inputs and ``n_out`` outputs),
     timed once per CPU and kernel and remembered in ``directory/lanes.json``."""
     import ctypes as ct
-    import json
     import time
 
     widths = lane_widths()
@@ -309,10 +419,7 @@ def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Pat
         return widths[0]
     key = f"{_cpu_tag()}:{block}:{hashlib.sha256(kernels.encode()).hexdigest()[:12]}"
     memo = directory / "lanes.json"
-    try:
-        known = json.loads(memo.read_text())
-    except (OSError, ValueError):
-        known = {}
+    known = _read_memo(memo)
     if key in known:
         return int(known[key])
     bench = string.Template(_BENCH).substitute(n_in=n_in, n_out=n_out, block=block)
@@ -326,14 +433,7 @@ def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Pat
         fn(2000)
         cost[w] = (time.perf_counter() - t0) / w  # per rollout
     best = min(cost, key=cost.get)
-    known[key] = best
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        tmp = memo.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(known, indent=1))
-        os.replace(tmp, memo)
-    except OSError:
-        pass
+    _write_memo(memo, key, best)
     return best
 
 

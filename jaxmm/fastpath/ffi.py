@@ -27,10 +27,12 @@ _VMAP_METHOD = "expand_dims"
 @dataclasses.dataclass(frozen=True, eq=False)
 class Kernels:
     """The FFI targets of one closed form: ``targets`` maps "all", "first" (and "step" when
-    ``form.has_step``) to registered target names."""
+    ``form.has_step``) to registered target names; ``flags``: the compiler flags its library took beyond
+    ``jaxmm.fastpath.c._FLAGS`` (:func:`jaxmm.fastpath.c.build_tuned`)."""
 
     form: ClosedForm
     targets: dict
+    flags: tuple = ()
 
     def __call__(self, *args):
         """Every output of the closed form (its output pytree), evaluated by the C kernel. Arguments are
@@ -98,6 +100,18 @@ def lanes_for(form: ClosedForm, directory: Path, cc: str | None = None) -> int:
     return c.choose_lanes(form.c_source, f"{form.name}_all_block", n_in, n_out, directory, cc)
 
 
+def _build(form: ClosedForm, source: str, name: str, directory: Path, cc: str | None) -> tuple[Path, tuple]:
+    """(library, extra flags) of ``source`` (``form``'s kernels and any built on them) at ``form``'s lane width,
+    with the compiler flags that run ``form``'s fused RK4 step fastest here where it has one
+    (:func:`jaxmm.fastpath.c.build_tuned`)."""
+    blk = lanes_for(form, directory, cc)
+    if not form.has_step:
+        return c.build(source, name, directory, cc, blk), ()
+    n_in, n_out = sum(map(c._size, form.in_shapes)), sum(map(c._size, form.out_shapes))
+    return c.build_tuned(source, name, directory, cc, blk, f"{form.name}_step_block", n_in + 1, n_out,
+                         c._size(form.out_shapes[0]))  # fmt: skip
+
+
 def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> Kernels:
     """Build (or load) ``form``'s kernel library in ``directory`` and register its FFI targets.
 
@@ -106,9 +120,9 @@ def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> K
     """
     if not form.has_c:
         raise c.BuildError(f"{form.name}: no C kernel (an input or output is not float64)")
-    lib = c.build(form.c_source, form.name, directory, cc, lanes_for(form, directory, cc))
+    lib, flags = _build(form, form.c_source, form.name, directory, cc)
     kinds = ("all", "first", "step") if form.has_step else ("all", "first")
-    return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds})
+    return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds}, flags=flags)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -218,9 +232,9 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
     for m, name in names.items():
         source += c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes,
                                  upd.out_shapes, m, time_lanes=lanes)  # fmt: skip
-    lib = c.build(source, f"{rhs.name}__{upd.name}", directory, cc, lanes_for(rhs, directory, cc))
+    lib, flags = _build(rhs, source, f"{rhs.name}__{upd.name}", directory, cc)
     kinds = ("all", "first", "step") if rhs.has_step else ("all", "first")
-    kern = Kernels(form=rhs, targets={v: c.register(lib, f"{rhs.name}_{v}_ffi") for v in kinds})
+    kern = Kernels(form=rhs, targets={v: c.register(lib, f"{rhs.name}_{v}_ffi") for v in kinds}, flags=flags)
     steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name,
                             time_lanes=lanes)
              for m, name in names.items()}  # fmt: skip
