@@ -361,7 +361,7 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: i
     """:func:`build` of ``kernels`` (plus the chain function ``jm_bench_chain`` of ``step_block``, a fused RK4 step
     with ``n_in`` inputs, the last dt, ``n_out`` outputs, the state the first ``n_x`` of both) with the flags of
     FLAG_CANDIDATES that run the chain fastest here (:func:`pick_flags`): every candidate compiled at once (the
-    cores are otherwise idle during a build: about one compile's wall time), each timed a few milliseconds, the
+    cores are otherwise idle during a build: about one compile's wall time), each timed about 30 ms, the
     choice remembered in ``directory/flags.json`` per CPU, compiler and source (with the times, us per step of
     the chain, for whoever wonders why). Returns (library, extra flags)."""
     import ctypes as ct
@@ -383,16 +383,22 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: i
     for lib in libs:
         fn = ct.CDLL(str(lib)).jm_bench_chain
         fn.argtypes, fn.restype = [ct.c_int64], ct.c_double
-        fn(50)
+        fn(50)  # the code's pages in
         fns.append(fn)
+    t0 = time.perf_counter()
+    fns[0](200)
+    iters = int(min(max(3e-3 / max((time.perf_counter() - t0) / 200, 1e-9), 200), 50_000))  # ~3 ms a sample
     times = [math.inf] * len(fns)
-    for r in range(7):  # in turns, minima: the host's noise meets both
+    # In turns, minima, for about 60 ms: the host's noise meets every candidate, and a just-finished XLA compile's
+    # worker threads (which spin a while on the cores) have stopped by the later rounds (seen: a first process's
+    # two chains both 50 % slow over its first 7 short rounds).
+    for r in range(10):
         for i in range(len(fns)) if r % 2 == 0 else reversed(range(len(fns))):
             t0 = time.perf_counter()
-            fns[i](1000)
-            times[i] = min(times[i], time.perf_counter() - t0)
+            fns[i](iters)
+            times[i] = min(times[i], (time.perf_counter() - t0) / iters)
     best = pick_flags(times)
-    _write_memo(memo, key, {"extra": list(FLAG_CANDIDATES[best]), "chain_us": [t / 1000 * 1e6 for t in times],
+    _write_memo(memo, key, {"extra": list(FLAG_CANDIDATES[best]), "chain_us": [t * 1e6 for t in times],
                             "candidates": [list(e) for e in FLAG_CANDIDATES]})  # fmt: skip
     return libs[best], FLAG_CANDIDATES[best]
 
