@@ -10,7 +10,9 @@ For each configuration: derive the closed loop (paper gains, parameters and path
 kernels ``Simulator()`` runs on its default backend, C), append a ``main`` that times the block functions
 on ``--blocks`` blocks of 4 rollouts (states = the paper start + uniform noise of width 1e-2; the other
 inputs at their paper values) and compile it after :data:`jaxmm.fastpath.c.PRELUDE_HEADER` with the flags
-of :mod:`jaxmm.fastpath.c` (``-shared -fPIC`` dropped). Settings (cache directory, C compiler) come from
+of :mod:`jaxmm.fastpath.c` (``_FLAGS``, ``-shared -fPIC`` dropped; not the scheduling flags
+:func:`jaxmm.fastpath.c.build_tuned` may add for a loop, which do not show in this loop over independent blocks:
+see ``steps_cost.py`` for the chain of one rollout's steps). Settings (cache directory, C compiler) come from
 the environment (``jaxmm.Settings.from_env()``: ``JAXMM_CACHE_DIR``, ``JAXMM_CC``/``CC``). Reports the best
 of ``--reps`` passes, us per rollout:
 
