@@ -112,6 +112,12 @@ def _build(form: ClosedForm, source: str, name: str, directory: Path, cc: str | 
                          c._size(form.out_shapes[0]))  # fmt: skip
 
 
+def _registered(form: ClosedForm, lib: Path, flags: tuple) -> Kernels:
+    """``form``'s Kernels from its block functions' FFI handlers in ``lib`` (built with the extra ``flags``)."""
+    kinds = ("all", "first", "step") if form.has_step else ("all", "first")
+    return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds}, flags=flags)
+
+
 def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> Kernels:
     """Build (or load) ``form``'s kernel library in ``directory`` and register its FFI targets.
 
@@ -120,9 +126,7 @@ def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> K
     """
     if not form.has_c:
         raise c.BuildError(f"{form.name}: no C kernel (an input or output is not float64)")
-    lib, flags = _build(form, form.c_source, form.name, directory, cc)
-    kinds = ("all", "first", "step") if form.has_step else ("all", "first")
-    return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds}, flags=flags)
+    return _registered(form, *_build(form, form.c_source, form.name, directory, cc))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -233,8 +237,7 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
         source += c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes,
                                  upd.out_shapes, m, time_lanes=lanes)  # fmt: skip
     lib, flags = _build(rhs, source, f"{rhs.name}__{upd.name}", directory, cc)
-    kinds = ("all", "first", "step") if rhs.has_step else ("all", "first")
-    kern = Kernels(form=rhs, targets={v: c.register(lib, f"{rhs.name}_{v}_ffi") for v in kinds}, flags=flags)
+    kern = _registered(rhs, lib, flags)
     steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name,
                             time_lanes=lanes)
              for m, name in names.items()}  # fmt: skip
