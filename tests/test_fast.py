@@ -457,7 +457,14 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     monkeypatch.setattr(C, "FLAG_CANDIDATES", ((), ("-fno-such-option-jaxmm",)))
     other = tmp_path / "rejected"
     assert build_kernels(form, other).flags == () and not (other / "flags.json").exists()
+    monkeypatch.setattr(C, "FLAG_CANDIDATES", ((), ("-fschedule-insns",)))
+    monkeypatch.setattr(C, "is_gcc", lambda cc: False)  # another compiler: the plain flags, nothing timed
+    monkeypatch.setattr(C, "pick_flags", lambda *a, **k: pytest.fail("timed for a compiler not GCC"))
+    assert build_kernels(form, tmp_path / "not_gcc").flags == ()
     monkeypatch.undo()
+    version = __import__("subprocess").run([*C.compiler(SETTINGS.cc).split(), "--version"], capture_output=True,
+                                           text=True).stdout  # fmt: skip
+    assert C.is_gcc(SETTINGS.cc) is ("Free Software Foundation" in version)  # GCC's banner, not clang's
     x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 3)))
     np.testing.assert_allclose(jax.vmap(kern)(x)[0], jax.vmap(f)(x)[0], rtol=1e-14, atol=1e-15)
 

@@ -306,7 +306,7 @@ def _build_all(kernels: str, name: str, directory: Path, cc, blk: int, extras) -
 # leaves off on x86. Scheduling only, the same operations: the same bits (tests/test_fast.py). Measured on an AMD
 # EPYC (znver3, gcc 12; steps_cost.py's programs, interleaved, BENCHMARKS.md session 10): (nh,h) kinematic 0.82-0.86
 # of the time, (nh,h) dynamic 0.94 (one rollout) and 1.07 (a batch), (nh,nh) 1.04-1.16. So it is timed per kernel
-# and CPU, not assumed. (Clang ignores the flags with a warning: it then times two equal builds and keeps _FLAGS.)
+# and CPU, not assumed. GCC's flags: another compiler (clang ignores them with a warning) builds _FLAGS alone.
 FLAG_CANDIDATES = ((), ("-fschedule-insns", "-fsched-pressure"))
 FLAGS_MARGIN = 0.9  # another flag set is kept only when its chain runs in at most 0.9 of _FLAGS' time
 
@@ -326,6 +326,23 @@ double jm_bench_chain(int64_t iters) {
   return out[0][0];
 }
 """
+
+
+_IS_GCC: dict = {}
+
+
+def is_gcc(cc: str | None) -> bool:
+    """Whether the compiler :func:`compiler` finds for ``cc`` is GCC (it defines __GNUC__ and not __clang__;
+    asked once per process)."""
+    cmd = compiler(cc)
+    if cmd not in _IS_GCC:
+        try:
+            macros = subprocess.run([*cmd.split(), "-dM", "-E", "-x", "c", os.devnull], capture_output=True,
+                                    text=True, timeout=60).stdout  # fmt: skip
+        except (OSError, subprocess.SubprocessError, AttributeError):
+            macros = ""
+        _IS_GCC[cmd] = "__GNUC__" in macros and "__clang__" not in macros
+    return _IS_GCC[cmd]
 
 
 def pick_flags(times) -> int:
@@ -375,6 +392,8 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: i
     extra = tuple(entry.get("extra", ())) if isinstance(entry, dict) else None
     if extra in FLAG_CANDIDATES:  # remembered (and still a candidate)
         return build(source, name, directory, cc, blk, extra), extra
+    if not is_gcc(cc):
+        return build(source, name, directory, cc, blk), ()
     try:
         libs = _build_all(source, name, directory, cc, blk, FLAG_CANDIDATES)
     except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
