@@ -8,6 +8,8 @@ system and mode, with an exact model and under model mismatch.
 """
 
 import dataclasses
+import json
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -418,7 +420,7 @@ def test_lane_width_is_chosen_by_timing_where_the_cpu_offers_several(tmp_path, m
 
     w = lanes_for(form, tmp_path)
     assert w in (2, 4)
-    memo = __import__("json").loads((tmp_path / "lanes.json").read_text())
+    memo = json.loads((tmp_path / "lanes.json").read_text())
     assert list(memo.values()) == [w]
     monkeypatch.setattr(C, "build", lambda *a, **k: pytest.fail("timed again"))
     assert lanes_for(form, tmp_path) == w  # remembered, not rebuilt
@@ -446,7 +448,7 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     form = codegen.closed_form(f, jnp.zeros(3), name="flags_probe")
     assert form.has_step
     kern = build_kernels(form, tmp_path)
-    memo = __import__("json").loads((tmp_path / "flags.json").read_text())
+    memo = json.loads((tmp_path / "flags.json").read_text())
     (entry,) = memo.values()
     assert tuple(entry["extra"]) == kern.flags and kern.flags in C.FLAG_CANDIDATES
     assert len(entry["chain_us"]) == len(C.FLAG_CANDIDATES) and min(entry["chain_us"]) > 0
@@ -462,8 +464,7 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     monkeypatch.setattr(C, "pick_flags", lambda *a, **k: pytest.fail("timed for a compiler not GCC"))
     assert build_kernels(form, tmp_path / "not_gcc").flags == ()
     monkeypatch.undo()
-    version = __import__("subprocess").run([*C.compiler(SETTINGS.cc).split(), "--version"], capture_output=True,
-                                           text=True).stdout  # fmt: skip
+    version = subprocess.run([*C.compiler(SETTINGS.cc).split(), "--version"], capture_output=True, text=True).stdout
     assert C.is_gcc(SETTINGS.cc) is ("Free Software Foundation" in version)  # GCC's banner, not clang's
     x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 3)))
     np.testing.assert_allclose(jax.vmap(kern)(x)[0], jax.vmap(f)(x)[0], rtol=1e-14, atol=1e-15)
@@ -473,6 +474,8 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
 def test_the_flag_candidates_compute_the_same_bits(tmp_path):
     """The candidates only schedule instructions: the (nh,h) kinematic loop's fused RK4 step (the loop where the
     scheduling was measured to pay) built with each gives the same bits at 64 random states."""
+    if not C.is_gcc(SETTINGS.cc):
+        pytest.skip("the candidates are GCC's flags (another compiler builds the plain ones only)")
     S_ = jaxmm.NHH
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
     form = _form(S_, "kinematic", (S_.paper_state(), (g, p, p, task)))
