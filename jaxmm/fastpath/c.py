@@ -345,6 +345,13 @@ def is_gcc(cc: str | None) -> bool:
     return _IS_GCC[cmd]
 
 
+def _bench(lib: Path, symbol: str):
+    """The timing entry ``double symbol(int64_t iters)`` of the built library ``lib``, callable from Python."""
+    fn = getattr(ctypes.CDLL(str(lib)), symbol)
+    fn.argtypes, fn.restype = [ctypes.c_int64], ctypes.c_double
+    return fn
+
+
 def pick_flags(times) -> int:
     """Which of FLAG_CANDIDATES to keep, from their chain times (seconds, candidate 0 = _FLAGS alone): the fastest,
     if it takes at most FLAGS_MARGIN of candidate 0's time (host noise must not flip a choice that is remembered),
@@ -381,7 +388,6 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: i
     cores are otherwise idle during a build: about one compile's wall time), each timed about 30 ms, the
     choice remembered in ``directory/flags.json`` per CPU, compiler and source (with the times, us per step of
     the chain, for whoever wonders why). Returns (library, extra flags)."""
-    import ctypes as ct
     import time
 
     source = kernels + string.Template(_CHAIN).substitute(n_in=n_in, n_out=n_out, n_x=n_x, block=step_block)
@@ -400,8 +406,7 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: i
         return build(source, name, directory, cc, blk), ()
     fns = []
     for lib in libs:
-        fn = ct.CDLL(str(lib)).jm_bench_chain
-        fn.argtypes, fn.restype = [ct.c_int64], ct.c_double
+        fn = _bench(lib, "jm_bench_chain")
         fn(50)  # the code's pages in
         fns.append(fn)
     t0 = time.perf_counter()
@@ -436,7 +441,6 @@ def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Pat
     """The rollouts per vector (BLK) for ``kernels`` on this CPU: the only candidate of :func:`lane_widths`, or
     the fastest of them on ``block`` (a block function of ``kernels`` with ``n_in`` inputs and ``n_out`` outputs),
     timed once per CPU and kernel and remembered in ``directory/lanes.json``."""
-    import ctypes as ct
     import time
 
     widths = lane_widths()
@@ -450,9 +454,7 @@ def choose_lanes(kernels: str, block: str, n_in: int, n_out: int, directory: Pat
     bench = string.Template(_BENCH).substitute(n_in=n_in, n_out=n_out, block=block)
     cost = {}
     for w in widths:
-        lib = ct.CDLL(str(build(kernels + bench, f"lanes_{block}", directory, cc, w)))
-        fn = lib.jm_bench_lanes
-        fn.argtypes, fn.restype = [ct.c_int64], ct.c_double
+        fn = _bench(build(kernels + bench, f"lanes_{block}", directory, cc, w), "jm_bench_lanes")
         fn(50)
         t0 = time.perf_counter()
         fn(2000)

@@ -94,9 +94,14 @@ class Kernels:
         return f(*[jnp.asarray(leaf, jnp.float64) for leaf in leaves], *extra)
 
 
+def _n_scalars(form: ClosedForm) -> tuple[int, int]:
+    """(input scalars, output scalars) of ``form``'s block functions."""
+    return sum(map(c._size, form.in_shapes)), sum(map(c._size, form.out_shapes))
+
+
 def lanes_for(form: ClosedForm, directory: Path, cc: str | None = None) -> int:
     """The rollouts per vector for ``form``'s kernels on this CPU (:func:`jaxmm.fastpath.c.choose_lanes`)."""
-    n_in, n_out = sum(map(c._size, form.in_shapes)), sum(map(c._size, form.out_shapes))
+    n_in, n_out = _n_scalars(form)
     return c.choose_lanes(form.c_source, f"{form.name}_all_block", n_in, n_out, directory, cc)
 
 
@@ -107,7 +112,7 @@ def _build(form: ClosedForm, source: str, name: str, directory: Path, cc: str | 
     blk = lanes_for(form, directory, cc)
     if not form.has_step:
         return c.build(source, name, directory, cc, blk), ()
-    n_in, n_out = sum(map(c._size, form.in_shapes)), sum(map(c._size, form.out_shapes))
+    n_in, n_out = _n_scalars(form)
     return c.build_tuned(source, name, directory, cc, blk, f"{form.name}_step_block", n_in + 1, n_out,
                          c._size(form.out_shapes[0]))  # fmt: skip
 
