@@ -1,7 +1,7 @@
 """Cost of the multi-step C kernel alone, without XLA: one rollout and one block of distinct rollouts.
 
     .venv/bin/python benchmarks/steps_cost.py [--systems nhh,nhnh] [--modes dynamic,kinematic] [--rounds 12]
-        [--compare-tree PATH]
+        [--compare-tree PATH] [--cflags=FLAGS ...]
 
 A tiny smoke run: ``benchmarks/steps_cost.py --systems nhh --modes kinematic --rounds 1``.
 
@@ -20,6 +20,10 @@ The programs run ``--rounds`` times, round robin (host noise hits all alike): mi
 PATH``: build the same programs from the jaxmm source tree at PATH too (another commit, e.g. from ``git worktree
 add /tmp/old <commit>``; it is imported with ``PYTHONPATH=PATH``, so it must have the same
 ``fields``/``fastpath.c`` entry points) and interleave them with this tree's; the ratio of the minima is the A/B.
+``--cflags FLAGS`` (repeatable): also build each program with FLAGS appended to the product's, interleaved the
+same way; reported with its ratio to the product's build and whether its outputs (every byte, after the 20 480
+steps) are the same bits: a flag that changes them changes results, not only speed (e.g. ``--cflags=-O3
+--cflags="-fschedule-insns -fsched-pressure"``: the ``=`` keeps argparse from reading the flags as its own).
 """
 
 from __future__ import annotations
@@ -61,15 +65,19 @@ int main(void) {
     double t = now() - t0;
     if (t < best) best = t;
   }
-  printf("%.4f %g\n", best / (32 * 640) * 1e6, out[0][0]);
+  uint64_t hash = 1469598103934665603ULL; /* FNV-1a of every output byte: do two builds compute the same bits? */
+  for (size_t i = 0; i < sizeof(out); i++) hash = (hash ^ ((const unsigned char*)out)[i]) * 1099511628211ULL;
+  printf("%.4f %g %016llx\n", best / (32 * 640) * 1e6, out[0][0], (unsigned long long)hash);
   return 0;
 }
 """
 )
 
 
-def build(configs, directory):
-    """Compile the ``one`` and ``block`` programs of each (system, mode) into ``directory``; returns their paths."""
+def build(configs, directory, variants=()):
+    """Compile the ``one`` and ``block`` programs of each (system, mode) into ``directory``; returns
+    ``{label: {"system mode kind": path}}``, label "this" for the product's flags and ``+FLAGS`` for each of
+    ``variants`` (extra flags appended to the product's)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -85,7 +93,7 @@ def build(configs, directory):
     if cc is None:
         raise SystemExit("no C compiler (set JAXMM_CC or CC)")
     flags = [f for f in c._FLAGS if f not in ("-fPIC", "-shared")]
-    exes = {}
+    exes = {"this": {}, **{f"+{v}": {} for v in variants}}
     for system_name, mode in configs:
         _, x0, (g, p, t), cf, vals, _ = floor.paper_loop(system_name, mode, initial=True)
         info = jax.eval_shape(lambda *a, cf=cf: cf(*a), x0, g, p, t)[1]
@@ -103,12 +111,18 @@ def build(configs, directory):
                 NB=len(vals), BASE=", ".join(map(floor._c_double, vals)), NX=x0.size, NACC=n_acc,
                 NARGS=len(vals) - x0.size, NTAU=int(info.tau.shape[0]), NAME="K", DISTINCT=distinct,
             )  # fmt: skip
-            exe = os.path.join(directory, f"{system_name}_{mode}_{kind}")
-            with open(exe + ".c", "w") as f:
+            base = os.path.join(directory, f"{system_name}_{mode}_{kind}")
+            with open(base + ".c", "w") as f:
                 f.write(c.PRELUDE_HEADER + src + main)
-            subprocess.run([*cc.split(), *flags, *extra, f"-I{jax.ffi.include_dir()}", exe + ".c", "-o", exe, "-lm"],
-                           check=True)  # fmt: skip
-            exes[f"{system_name} {mode} {kind}"] = exe
+            builds = []
+            for k, variant in enumerate(("", *variants)):
+                exe = f"{base}_{k}"
+                cmd = [*cc.split(), *flags, *extra, *variant.split(), f"-I{jax.ffi.include_dir()}", base + ".c", "-o",
+                       exe, "-lm"]  # fmt: skip
+                builds.append(subprocess.Popen(cmd))  # the variants compile in parallel
+                exes["this" if not k else f"+{variant}"][f"{system_name} {mode} {kind}"] = exe
+            if any(b.wait() for b in builds):
+                raise SystemExit(f"{base}.c: a build failed")
     return exes
 
 
@@ -118,14 +132,21 @@ def main():
     ap.add_argument("--modes", default="dynamic,kinematic")
     ap.add_argument("--rounds", type=int, default=12)
     ap.add_argument("--compare-tree", help="another jaxmm source tree to build the same programs from")
+    ap.add_argument(
+        "--cflags",
+        action="append",
+        default=[],
+        metavar="FLAGS",
+        help="also build with these flags appended to the product's (repeatable; experiments)",
+    )
     ap.add_argument("--build-only", help=argparse.SUPPRESS)  # internal: build into this folder, print the paths
     a = ap.parse_args()
     configs = [(s, m) for s in a.systems.split(",") for m in a.modes.split(",")]
     if a.build_only:
-        print(json.dumps(build(configs, a.build_only)))
+        print(json.dumps(build(configs, a.build_only)["this"]))
         return
     with tempfile.TemporaryDirectory() as d:
-        trees = {"this": build(configs, d)}
+        trees = build(configs, d, a.cflags)
         if a.compare_tree:
             other = os.path.join(d, "other")
             os.makedirs(other)
@@ -135,24 +156,35 @@ def main():
                                  capture_output=True, text=True).stdout  # fmt: skip
             trees["other"] = json.loads(out.strip().splitlines()[-1])
         times = {(t, k): [] for t in trees for k in trees["this"]}
+        hashes = {}
         for r in range(a.rounds):
             for k in trees["this"]:
                 for t in trees if r % 2 == 0 else list(trees)[::-1]:
-                    run = subprocess.run([trees[t][k]], check=True, capture_output=True, text=True)
-                    times[(t, k)].append(float(run.stdout.split()[0]))
+                    run = subprocess.run([trees[t][k]], check=True, capture_output=True, text=True).stdout.split()
+                    times[(t, k)].append(float(run[0]))
+                    hashes[(t, k)] = run[2] if len(run) > 2 else None  # an older tree's programs print none
     print(f"multi-step C kernel alone, us per RK4 step of one block (BLK rollouts), {a.rounds} rounds; "
           f"load {os.getloadavg()[0]:.1f}", file=sys.stderr)  # fmt: skip
+    # the change tried is faster where its ratio is below 1: this / the other tree, a variant's flags / the product's
     head = "| system | mode | rollouts | this: min (median) |"
-    if a.compare_tree:
-        head += f" {a.compare_tree}: min (median) | this / other (minima) |"
+    for t in list(trees)[1:]:
+        if t == "other":
+            head += f" {a.compare_tree}: min (median) | this / other (minima) |"
+        else:
+            head += f" {t}: min (median) | / this | same bits |"
     print(head + "\n|" + "---|" * (head.count("|") - 1))
     for k in trees["this"]:
-        row = f"| {k.replace(' ', ' | ')} |"
+        this = min(times[("this", k)])
+        row = f"| {k.replace(' ', ' | ')} | {this:.4f} ({statistics.median(times[('this', k)]):.4f}) |"
         for t in trees:
+            if t == "this":
+                continue
             v = times[(t, k)]
             row += f" {min(v):.4f} ({statistics.median(v):.4f}) |"
-        if a.compare_tree:
-            row += f" {min(times[('this', k)]) / min(times[('other', k)]):.3f} |"
+            if t == "other":
+                row += f" {this / min(v):.3f} |"
+            else:
+                row += f" {min(v) / this:.3f} | {'yes' if hashes[(t, k)] == hashes[('this', k)] else 'no'} |"
         print(row, flush=True)
 
 
