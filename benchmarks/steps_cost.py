@@ -19,11 +19,13 @@ in the last digits (the standard path, as in a large batch). Reported: us per RK
 The programs run ``--rounds`` times, round robin (host noise hits all alike): min and median. ``--compare-tree
 PATH``: build the same programs from the jaxmm source tree at PATH too (another commit, e.g. from ``git worktree
 add /tmp/old <commit>``; it is imported with ``PYTHONPATH=PATH``, so it must have the same
-``fields``/``fastpath.c`` entry points) and interleave them with this tree's; the ratio of the minima is the A/B.
-``--cflags FLAGS`` (repeatable): also build each program with FLAGS appended to the product's, interleaved the
-same way; reported with its ratio to the product's build and whether its outputs (every byte, after the 20 480
-steps) are the same bits: a flag that changes them changes results, not only speed (e.g. ``--cflags=-O3
---cflags="-fschedule-insns -fsched-pressure"``: the ``=`` keeps argparse from reading the flags as its own).
+``fields``/``fastpath.c`` entry points) and interleave them with this tree's; the ratio of the minima is the A/B,
+and "same bits" says whether both trees' programs end in the same outputs (this script builds both, from each
+tree's jaxmm). ``--cflags FLAGS`` (repeatable): also build each program with FLAGS appended to the product's,
+interleaved the same way; reported with its ratio to the product's build and whether its outputs (every byte,
+after the 20 480 steps) are the same bits: a flag that changes them changes results, not only speed (e.g.
+``--cflags=-O3 --cflags="-fschedule-insns -fsched-pressure"``: the ``=`` keeps argparse from reading the flags as
+its own).
 """
 
 from __future__ import annotations
@@ -162,14 +164,14 @@ def main():
                 for t in trees if r % 2 == 0 else list(trees)[::-1]:
                     run = subprocess.run([trees[t][k]], check=True, capture_output=True, text=True).stdout.split()
                     times[(t, k)].append(float(run[0]))
-                    hashes[(t, k)] = run[2] if len(run) > 2 else None  # an older tree's programs print none
+                    hashes[(t, k)] = run[2]
     print(f"multi-step C kernel alone, us per RK4 step of one block (BLK rollouts), {a.rounds} rounds; "
           f"load {os.getloadavg()[0]:.1f}", file=sys.stderr)  # fmt: skip
     # the change tried is faster where its ratio is below 1: this / the other tree, a variant's flags / the product's
     head = "| system | mode | rollouts | this: min (median) |"
     for t in list(trees)[1:]:
         if t == "other":
-            head += f" {a.compare_tree}: min (median) | this / other (minima) |"
+            head += f" {a.compare_tree}: min (median) | this / other (minima) | same bits |"
         else:
             head += f" {t}: min (median) | / this | same bits |"
     print(head + "\n|" + "---|" * (head.count("|") - 1))
@@ -181,10 +183,8 @@ def main():
                 continue
             v = times[(t, k)]
             row += f" {min(v):.4f} ({statistics.median(v):.4f}) |"
-            if t == "other":
-                row += f" {this / min(v):.3f} |"
-            else:
-                row += f" {min(v) / this:.3f} | {'yes' if hashes[(t, k)] == hashes[('this', k)] else 'no'} |"
+            same = "yes" if hashes[(t, k)] == hashes[("this", k)] else "no"
+            row += f" {this / min(v) if t == 'other' else min(v) / this:.3f} | {same} |"
         print(row, flush=True)
 
 
