@@ -484,8 +484,7 @@ def test_the_flag_candidates_compute_the_same_bits(tmp_path):
     xs = _random_inputs(S_, 64, seed=11)
     outs = []
     for lib in libs:
-        kern = codegen.ffi.Kernels(form=form, targets={v: C.register(lib, f"{form.name}_{v}_ffi")
-                                                       for v in ("all", "first", "step")})  # fmt: skip
+        kern = codegen.ffi._registered(form, lib, ())
         step = jax.jit(jax.vmap(lambda y, kern=kern: kern.step(1e-2, y, g, p, task, reference=None)))
         outs.append([np.asarray(v) for v in jax.tree_util.tree_leaves(step(xs))])
     for got in outs[1:]:

@@ -335,11 +335,13 @@ def is_gcc(cc: str | None) -> bool:
     """Whether the compiler :func:`compiler` finds for ``cc`` is GCC (it defines __GNUC__ and not __clang__;
     asked once per process)."""
     cmd = compiler(cc)
+    if cmd is None:
+        return False
     if cmd not in _IS_GCC:
         try:
             macros = subprocess.run([*cmd.split(), "-dM", "-E", "-x", "c", os.devnull], capture_output=True,
                                     text=True, timeout=60).stdout  # fmt: skip
-        except (OSError, subprocess.SubprocessError, AttributeError):
+        except (OSError, subprocess.SubprocessError):
             macros = ""
         _IS_GCC[cmd] = "__GNUC__" in macros and "__clang__" not in macros
     return _IS_GCC[cmd]
@@ -367,15 +369,21 @@ def _read_memo(path: Path) -> dict:
         return {}
 
 
+def write_text_replacing(path: Path, text: str):
+    """Write ``text`` to ``path`` through a temporary file moved over it (atomic: a concurrent process reads the
+    whole file or the old one, never half); raises OSError (a read-only cache directory)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _write_memo(path: Path, key: str, value):
     """Add ``key: value`` to the JSON memo at ``path`` (atomically; a read-only directory just forgets)."""
     known = _read_memo(path)
     known[key] = value
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps(known, indent=1))
-        os.replace(tmp, path)
+        write_text_replacing(path, json.dumps(known, indent=1))
     except OSError:
         pass
 

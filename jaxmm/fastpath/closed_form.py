@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
 import re
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import jax
 import numpy as np
 
 from . import namespaces
-from .c import C_VERSION
+from .c import C_VERSION, write_text_replacing
 
 # Bump when the emitted code would change for the same jaxpr (invalidates the disk cache).
 CODEGEN_VERSION = 7
@@ -204,9 +203,6 @@ def _write_cache(files):
     try:
         for p, text in files:
             if text is not None:
-                p.parent.mkdir(parents=True, exist_ok=True)
-                tmp = p.with_suffix(f".tmp{os.getpid()}")
-                tmp.write_text(text)
-                os.replace(tmp, p)  # atomic: concurrent processes never read half a file
+                write_text_replacing(p, text)  # atomic: concurrent processes never read half a file
     except OSError:
         pass  # a read-only cache directory: derive again next time
