@@ -30,6 +30,7 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import linalg
 from . import summaries as _summ
@@ -198,14 +199,17 @@ def _steps_method(cf, kernels, summary, exact_model):
 
 
 def generated_field(system, *, mode, coriolis, correction, exact_model, example, backend="auto",
-                    settings: Settings | None = None, log=None, ops=None, summary=None) -> VectorField:  # fmt: skip
+                    settings: Settings | None = None, log=None, ops=None, summary=None,
+                    single: bool = False) -> VectorField:  # fmt: skip
     """The closed form of ``system.rhs`` as a field (see the module docstring); built now, called later.
 
     ``backend``: "c", "xla" or "auto" (:func:`resolve_backend`); ``ops``: the namespace of the XLA
     form (default: :data:`~jaxmm.fastpath.namespaces.FAST_JAX` on CPU, the native functions elsewhere).
     ``summary``: (SummaryConfig, singular_tol, frenet_tol) of the rollouts to come: with the C backend the
-    field then also gets a multi-step kernel with those summaries folded in (``VectorField.steps``).
-    Where the loop has no closed form, warns and returns the reference field.
+    field then also gets a multi-step kernel with those summaries folded in (``VectorField.steps``), from the
+    library build tuned for a single rollout where ``single`` (the field of runs of a batch of 1), else for a batch
+    (:func:`jaxmm.fastpath.ffi.build_with_steps`: the same bits either way; ``example``'s values are what the
+    first build times). Where the loop has no closed form, warns and returns the reference field.
     """
     from .fastpath import Unsupported, c, namespaces
     from .fastpath.ffi import build_kernels, build_with_steps
@@ -232,7 +236,9 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
             if summary is not None and cf.has_step:  # one library: the field's kernels and the multi-step ones
                 info_struct = cf.out_struct[1]
                 upd = summary_update_form(int(jnp.size(example[0])), info_struct, summary, settings)
-                kern, multi = build_with_steps(cf, upd, settings.closed_form_dir, settings.cc, (1, STEPS_ROWS))
+                inputs = [np.ravel(np.asarray(v, np.float64)) for v in jax.tree_util.tree_leaves(unpack(*example))]
+                kern, multi = build_with_steps(cf, upd, settings.closed_form_dir, settings.cc, (1, STEPS_ROWS),
+                                               single=single, inputs=np.concatenate(inputs))  # fmt: skip
                 steps = _steps_method(cf, multi, summary, exact_model)
             else:
                 kern = build_kernels(cf, settings.closed_form_dir, settings.cc)
@@ -255,12 +261,14 @@ def generated_field(system, *, mode, coriolis, correction, exact_model, example,
 
 
 def build_field(system, rhs: str, *, mode, coriolis, correction, exact_model, example, backend="auto",
-                settings: Settings | None = None, log=None, summary=None) -> VectorField:  # fmt: skip
+                settings: Settings | None = None, log=None, summary=None,
+                single: bool = False) -> VectorField:  # fmt: skip
     """``rhs`` = "generated" (default everywhere) or "reference": the field of :func:`generated_field` or
-    :func:`reference_field` (``summary``: see generated_field)."""
+    :func:`reference_field` (``summary``, ``single``: see generated_field)."""
     if rhs == "reference":
         return reference_field(system, mode=mode, coriolis=coriolis, correction=correction, exact_model=exact_model)
     if rhs != "generated":
         raise ValueError(f"rhs must be one of {RHS_CHOICES}, got {rhs!r}")
     return generated_field(system, mode=mode, coriolis=coriolis, correction=correction, exact_model=exact_model,
-                           example=example, backend=backend, settings=settings, log=log, summary=summary)  # fmt: skip
+                           example=example, backend=backend, settings=settings, log=log, summary=summary,
+                           single=single)  # fmt: skip

@@ -350,19 +350,20 @@ class Simulator:
 
     # --- the vector field (built here, before jit) -------------------------------------------------------
     def field(self, args: dict, in_axes: tuple):
-        """The VectorField for prepared arguments (cached per exact/mismatched model and argument structure):
-        derived and compiled now if needed, never inside a trace."""
+        """The VectorField for prepared arguments (cached per exact/mismatched model, argument structure and
+        whether they are one rollout): derived and compiled now if needed, never inside a trace."""
         exact = same_values(args["plant"], args["nominal"])
         one = {n: v if ax is None else jax.tree_util.tree_map(lambda a: a[0], v)
                for (n, v), ax in zip(args.items(), in_axes, strict=True)}  # fmt: skip
+        single = _one_rollout(args, in_axes)
         leaves, tree = jax.tree_util.tree_flatten(one)
-        key = (exact, tree, tuple(np.shape(v) for v in leaves))
+        key = (exact, tree, tuple(np.shape(v) for v in leaves), single)
         if key not in self._fields:
             example = (one["x0"], (one["gains"], one["plant"], one["nominal"], one["task"]))
             self._fields[key] = build_field(self.system, self.rhs, mode=self.mode, coriolis=self.coriolis,
                                             correction=self.correction, exact_model=exact, example=example,
                                             backend=self.backend or "auto", settings=self.settings,
-                                            log=self.log, summary=self._summary_spec())  # fmt: skip
+                                            log=self.log, summary=self._summary_spec(), single=single)  # fmt: skip
         return self._fields[key]
 
     def _summary_spec(self) -> tuple:
@@ -518,6 +519,15 @@ def _without_silent_sensor(task):
     if sensor is None or np.any(np.asarray(sensor.sigma) != 0) or np.any(np.asarray(sensor.bias) != 0):
         return task
     return dataclasses.replace(task, sensor=None)
+
+
+def _one_rollout(args: dict, in_axes: tuple) -> bool:
+    """Whether prepared arguments are one rollout: none batched, or a batch of 1 (which the C kernels run on their
+    single-rollout path too: the handler fills every lane with it)."""
+    sizes = {
+        np.shape(jax.tree_util.tree_leaves(v)[0])[0] for v, ax in zip(args.values(), in_axes, strict=True) if ax == 0
+    }
+    return sizes <= {1}
 
 
 def batch_sharding(batch_size: int | None):

@@ -9,6 +9,7 @@ system and mode, with an exact model and under model mismatch.
 
 import dataclasses
 import json
+import shutil
 import subprocess
 
 import jax
@@ -450,9 +451,9 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     kern = build_kernels(form, tmp_path)
     memo = json.loads((tmp_path / "flags.json").read_text())
     (entry,) = memo.values()
-    assert tuple(entry["extra"]) == kern.flags and kern.flags in C.FLAG_CANDIDATES
-    assert len(entry["chain_us"]) == len(C.FLAG_CANDIDATES) and min(entry["chain_us"]) > 0
-    assert kern.flags == C.FLAG_CANDIDATES[C.pick_flags(entry["chain_us"])]
+    assert tuple(entry["extra"]["chain"]) == kern.flags and kern.flags in C.FLAG_CANDIDATES
+    assert len(entry["us"]["chain"]) == len(C.FLAG_CANDIDATES) and min(entry["us"]["chain"]) > 0
+    assert kern.flags == C.FLAG_CANDIDATES[C.pick_flags(entry["us"]["chain"])]
     monkeypatch.setattr(C, "pick_flags", lambda *a, **k: pytest.fail("timed again"))
     assert build_kernels(form, tmp_path).flags == kern.flags
     monkeypatch.undo()
@@ -468,6 +469,53 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     assert C.is_gcc(SETTINGS.cc) is ("Free Software Foundation" in version)  # GCC's banner, not clang's
     x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 3)))
     np.testing.assert_allclose(jax.vmap(kern)(x)[0], jax.vmap(f)(x)[0], rtol=1e-14, atol=1e-15)
+
+
+def _sim_in(cache, **kw):
+    """A Simulator of the (nh,h) kinematic loop on the cache directory ``cache``, which gets the suite's derived
+    closed forms (their .py and .c: nothing derived again) but none of its libraries or timing memos."""
+    forms = cache / "closed_form"
+    forms.mkdir(parents=True, exist_ok=True)
+    for f in [*SETTINGS.closed_form_dir.glob("*.py"), *SETTINGS.closed_form_dir.glob("*.c")]:
+        shutil.copy(f, forms / f.name)
+    return jaxmm.Simulator("nhh", mode="kinematic", t_final=0.05, dt=1e-3, save_dt=1e-2,
+                           settings=Settings(cache_dir=cache), **kw)  # fmt: skip
+
+
+@needs_c
+def test_a_multi_step_library_is_tuned_per_path(tmp_path, monkeypatch):
+    """A closed loop's library with its multi-step kernels is timed as a single rollout runs it and as a batch does
+    (c.steps_bench's two entries, on the rollout's inputs): each path keeps its own candidate, remembered in
+    flags.json with the times; a later build reads it (no timing). Made to pick differently, a single rollout and a
+    batch load different builds of the same source, and the one rollout still equals its row of the batch bit for
+    bit (the candidates change no result bit)."""
+    if not C.is_gcc(SETTINGS.cc):
+        pytest.skip("the candidates are GCC's flags (another compiler builds the plain ones only)")
+    x0 = np.asarray(jaxmm.NHH.paper_state()) + np.random.default_rng(3).normal(0.0, 0.05, (3, jaxmm.NHH.n_x))
+    _sim_in(tmp_path / "timed").run(x0=x0[0])
+    memo = json.loads((tmp_path / "timed" / "closed_form" / "flags.json").read_text())
+    (entry,) = [v for k, v in memo.items() if "summary_update" in k]
+    assert set(entry["extra"]) == set(entry["us"]) == set(C.STEPS_BENCH_PATHS)
+    for path, times in entry["us"].items():
+        assert len(times) == len(C.FLAG_CANDIDATES) and min(times) > 0
+        assert tuple(entry["extra"][path]) == C.FLAG_CANDIDATES[C.pick_flags(times)]
+
+    times = {"one": [1.0, 0.5], "block": [1.0, 2.0]}  # the scheduled build for one rollout, the plain one for a batch
+    monkeypatch.setattr(C, "_time_paths", lambda libs, paths, inputs: {p: times[p] for p in paths})
+    sim = _sim_in(tmp_path / "split")
+    one, batch = sim.run(x0=x0[1]), sim.run(x0=x0)
+    targets = [sim.field(*sim.prepare(x0=x)[:2]).steps.kernels[1].target for x in (x0[1], x0)]
+    assert targets[0] != targets[1]  # two libraries
+    (entry,) = [v for k, v in json.loads((tmp_path / "split" / "closed_form" / "flags.json").read_text()).items()
+                if "summary_update" in k]  # fmt: skip
+    assert entry["extra"] == {"one": list(C.FLAG_CANDIDATES[1]), "block": []}
+    np.testing.assert_array_equal(one.state, batch.state[1])
+    np.testing.assert_array_equal(one.tau, batch.tau[1])
+    for key, v in one.summary.items():
+        np.testing.assert_array_equal(v, np.asarray(batch.summary[key])[1], err_msg=key)
+    monkeypatch.setattr(C, "_time_paths", lambda *a: pytest.fail("timed again"))
+    again = _sim_in(tmp_path / "split").run(x0=x0[1])  # a new Simulator: its fields built anew, from the memo
+    np.testing.assert_array_equal(again.state, one.state)
 
 
 @needs_c

@@ -50,8 +50,9 @@ with ``-O2 -march=native -fno-math-errno -fno-trapping-math
 measured and harmless) and no ``-ffinite-math-only``: NaN and infinity keep
 their IEEE meaning (the diagnostics rely on them). The vector width (BLK) is
 chosen for the CPU at run time (:func:`lane_widths`, :func:`choose_lanes`), and so are
-extra scheduling flags per closed loop (:func:`build_tuned`: timed, kept only where
-they pay; they change no result bit). Shared
+extra scheduling flags per closed loop and path, a single rollout or a batch
+(:func:`build_tuned`: the multi-step kernel itself timed on a rollout's inputs, a flag
+kept only where it pays; none changes a result bit). Shared
 libraries are cached next to the generated Python
 (``Settings.closed_form_dir``), keyed by the source, the compiler command
 and the CPU, so a different machine never loads a library built for another
@@ -301,19 +302,25 @@ def _build_all(kernels: str, name: str, directory: Path, cc, blk: int, extras) -
     return [t[2] for t in targets]
 
 
-# Compiler flags tried on top of _FLAGS for each closed loop's library, the fastest on this CPU kept
-# (:func:`build_tuned`): GCC's register-pressure-aware instruction scheduling before register allocation, which it
-# leaves off on x86. Scheduling only, the same operations: the same bits (tests/test_fast.py). Measured on an AMD
-# EPYC (znver3, gcc 12; steps_cost.py's programs, interleaved, BENCHMARKS.md session 10): (nh,h) kinematic 0.82-0.86
-# of the time, (nh,h) dynamic 0.94 (one rollout) and 1.07 (a batch), (nh,nh) 1.04-1.16. So it is timed per kernel
-# and CPU, not assumed. GCC's flags: another compiler (clang ignores them with a warning) builds _FLAGS alone.
+# Compiler flags tried on top of _FLAGS for each closed loop's library, the fastest on this CPU kept for each path
+# it serves (:func:`build_tuned`): GCC's register-pressure-aware instruction scheduling before register allocation,
+# which it leaves off on x86. Scheduling only, the same operations: the same bits (tests/test_fast.py). It depends
+# on the loop and the path (`Simulator` A/B, AMD EPYC, gcc 12, BENCHMARKS.md session 12): (nh,h) kinematic 0.86 of
+# the time at batch 1 and in a batch, (nh,h) dynamic 0.92 at batch 1 but 1.03 in a batch, (nh,nh) 1.01-1.10. So it
+# is timed per kernel, path and CPU, not assumed. (Where the code falls matters on these kernels too: a block
+# function is 10-25 KB of straight-line code, more than a Zen 3 micro-op cache holds, and the same source with its
+# functions aligned otherwise ran 7 % faster or 17 % slower in a benchmark program; but no alignment paid in the
+# product itself: 0.98-1.01.) GCC's flags: another compiler (clang ignores them with a warning) builds _FLAGS alone.
 FLAG_CANDIDATES = ((), ("-fschedule-insns", "-fsched-pressure"))
-FLAGS_MARGIN = 0.9  # another flag set is kept only when its chain runs in at most 0.9 of _FLAGS' time
+# Another flag set is kept only where it runs in at most 0.95 of _FLAGS' time: the interleaved minima of the
+# timing below repeat to about 1 % within a process and 2 % between processes, and a choice the noise flipped
+# anyway would cost little (every candidate gives the same bits).
+FLAGS_MARGIN = 0.95
 
-# The chain build_tuned times: RK4 steps of one block through the fused step block, each step's outputs fed back
-# into its state inputs (x + 1e-300 * x_new keeps the values while every step waits for the last, as a rollout's
-# steps do: the latency of the block's critical path counts, which the scheduling changes; a loop over independent
-# blocks would hide it). Exported in every tuned library (a few bytes).
+# The chain build_tuned times for a library without a multi-step kernel: RK4 steps of one block through the fused
+# step block, each step's outputs fed back into its state inputs (x + 1e-300 * x_new keeps the values while every
+# step waits for the last, as a rollout's steps do: the latency of the block's critical path counts, which the
+# scheduling changes; a loop over independent blocks would hide it). Exported in every such library (a few bytes).
 _CHAIN = r"""
 double jm_bench_chain(int64_t iters) {
   vd in[${n_in}], out[${n_out}];
@@ -326,6 +333,59 @@ double jm_bench_chain(int64_t iters) {
   return out[0][0];
 }
 """
+
+
+def chain_bench(step_block: str, n_in: int, n_out: int, n_x: int) -> str:
+    """The timing entry ``jm_bench_chain`` of :data:`_CHAIN` on the fused step block ``step_block`` (``n_in``
+    inputs, dt last; ``n_out`` outputs; the state the first ``n_x`` of both)."""
+    return string.Template(_CHAIN).substitute(n_in=n_in, n_out=n_out, n_x=n_x, block=step_block)
+
+
+# The timing entries of a library with a multi-step kernel: the kernel itself (kernels/steps.c.in), one block, as a
+# rollout runs it, from one rollout's inputs (jm_bench_inputs: x, then the closed loop's other arguments, filled
+# by build_tuned) over its first STEPS x iters steps: jm_bench_one with the lanes alike (a batch of 1: the
+# single-rollout path), jm_bench_block with the state's lanes apart in the last digits (a batch: the standard
+# path). The code in the places where the product runs it, on the data it meets (the block functions' speed
+# depends on both). Under flush-to-zero, as XLA's CPU runtime runs the kernels (a subnormal costs a microcode
+# assist that a rollout under XLA never pays). The kernel's count of lane steps grows (tests count differences).
+_STEPS_BENCH = r"""
+double jm_bench_inputs[${n_x} + ${n_args}] = {0};
+static double jm_bench_run(int64_t iters, double distinct) {
+  enum { NX = ${n_x}, NACC = ${n_acc}, NARGS = ${n_args}, STEPS = 64, NIN = NX + NACC + 1 + NARGS + 4,
+         NOUT = NX + NACC + ${m_rows} * (NX + ${n_tau}) };
+  vd in[NIN], out[NOUT];
+#if defined(__x86_64__) || defined(__i386__)
+  const unsigned csr = __builtin_ia32_stmxcsr();
+  __builtin_ia32_ldmxcsr(csr | 0x8040); /* FTZ | DAZ */
+#endif
+  for (int i = 0; i < NX; i++)
+    for (int l = 0; l < BLK; l++) in[i][l] = jm_bench_inputs[i] * (1.0 + distinct * 1e-9 * l);
+  for (int i = 0; i < NACC; i++) in[NX + i] = VD(0.0);
+  in[NX + NACC] = VD(0.0);
+  for (int i = 0; i < NARGS; i++) in[NX + NACC + 1 + i] = VD(jm_bench_inputs[NX + i]);
+  in[NIN - 4] = VD(1e-3); in[NIN - 3] = VD(0.0); in[NIN - 2] = VD((double)STEPS); in[NIN - 1] = VD(1.0);
+  for (int64_t it = 0; it < iters; it++) {
+    ${kernel}_block(in, out);
+    memcpy(in, out, (NX + NACC) * sizeof(vd));
+    in[NX + NACC] = VD((double)(STEPS * (it + 1)));
+  }
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_ldmxcsr(csr);
+#endif
+  return out[0][0];
+}
+double jm_bench_one(int64_t iters) { return jm_bench_run(iters, 0.0); }
+double jm_bench_block(int64_t iters) { return jm_bench_run(iters, 1.0); }
+"""
+STEPS_BENCH_PATHS = ("one", "block")  # the paths a multi-step library is tuned for (batch 1, a batch)
+
+
+def steps_bench(kernel: str, n_x: int, n_args: int, n_acc: int, n_tau: int, m_rows: int) -> str:
+    """The timing entries ``jm_bench_one`` and ``jm_bench_block`` (:data:`_STEPS_BENCH`) of the multi-step kernel
+    ``kernel`` (:func:`steps_source`: ``n_x`` state, ``n_args`` other closed-loop scalars, ``n_acc`` accumulator
+    scalars, ``n_tau`` torques, ``m_rows`` save intervals per call) and the array ``jm_bench_inputs`` they read."""
+    return string.Template(_STEPS_BENCH).substitute(kernel=kernel, n_x=n_x, n_args=n_args, n_acc=n_acc, n_tau=n_tau,
+                                                    m_rows=m_rows)  # fmt: skip
 
 
 _IS_GCC: dict = {}
@@ -355,9 +415,9 @@ def _bench(lib: Path, symbol: str):
 
 
 def pick_flags(times) -> int:
-    """Which of FLAG_CANDIDATES to keep, from their chain times (seconds, candidate 0 = _FLAGS alone): the fastest,
-    if it takes at most FLAGS_MARGIN of candidate 0's time (host noise must not flip a choice that is remembered),
-    else 0."""
+    """Which of FLAG_CANDIDATES to keep, from their times on one path (seconds, candidate 0 = _FLAGS alone): the
+    fastest, if it takes at most FLAGS_MARGIN of candidate 0's time (host noise must not flip a choice that is
+    remembered), else 0."""
     best = min(range(len(times)), key=lambda i: times[i])
     return best if times[best] <= FLAGS_MARGIN * times[0] else 0
 
@@ -388,51 +448,73 @@ def _write_memo(path: Path, key: str, value):
         pass
 
 
-def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: int, step_block: str, n_in: int,
-                n_out: int, n_x: int) -> tuple[Path, tuple]:  # fmt: skip
-    """:func:`build` of ``kernels`` (plus the chain function ``jm_bench_chain`` of ``step_block``, a fused RK4 step
-    with ``n_in`` inputs, the last dt, ``n_out`` outputs, the state the first ``n_x`` of both) with the flags of
-    FLAG_CANDIDATES that run the chain fastest here (:func:`pick_flags`): every candidate compiled at once (the
-    cores are otherwise idle during a build: about one compile's wall time), each timed about 30 ms, the
-    choice remembered in ``directory/flags.json`` per CPU, compiler and source (with the times, us per step of
-    the chain, for whoever wonders why). Returns (library, extra flags)."""
+def _time_paths(libs, paths, inputs) -> dict:
+    """{path: [seconds per iteration of ``jm_bench_{path}`` in each of ``libs``]}: in turns, minima, about 3 ms a
+    sample and 10 rounds per path, ``inputs`` (if any) written to each library's ``jm_bench_inputs`` first."""
     import time
 
-    source = kernels + string.Template(_CHAIN).substitute(n_in=n_in, n_out=n_out, n_x=n_x, block=step_block)
-    key = f"{_cpu_tag()}:{compiler(cc)}:{name}:{hashlib.sha256(source.encode()).hexdigest()[:16]}:{blk}"
+    times = {}
+    for path in paths:
+        fns = []
+        for lib in libs:
+            if inputs is not None:
+                (ctypes.c_double * len(inputs)).in_dll(ctypes.CDLL(str(lib)), "jm_bench_inputs")[:] = list(inputs)
+            fn = _bench(lib, f"jm_bench_{path}")
+            fn(2)  # the code's pages in
+            fns.append(fn)
+        t0 = time.perf_counter()
+        fns[0](4)
+        per = max((time.perf_counter() - t0) / 4, 1e-9)
+        iters = int(min(max(3e-3 / per, 2), 50_000))  # ~3 ms a sample
+        best = [math.inf] * len(fns)
+        # In turns, minima: the host's noise meets every candidate, and a just-finished XLA compile's worker
+        # threads (which spin a while on the cores) have stopped by the later rounds (seen: a first process's
+        # two chains both 50 % slow over its first 7 short rounds).
+        for r in range(10):
+            for i in range(len(fns)) if r % 2 == 0 else reversed(range(len(fns))):
+                t0 = time.perf_counter()
+                fns[i](iters)
+                best[i] = min(best[i], (time.perf_counter() - t0) / iters)
+        times[path] = best
+    return times
+
+
+TUNE_VERSION = 2  # part of flags.json's keys: bump when what is timed changes (1: the chain alone, one pick)
+
+
+def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: int, bench: str, paths=("chain",),
+                inputs=None) -> dict:  # fmt: skip
+    """:func:`build` of ``kernels`` + ``bench`` (C exporting a timing entry ``double jm_bench_{path}(int64_t
+    iters)`` for each of ``paths``, and, where ``inputs`` is given, the array ``double jm_bench_inputs[]`` they
+    read, filled from ``inputs`` before timing: :func:`chain_bench`, :func:`steps_bench`) with, for each path, the
+    flags of FLAG_CANDIDATES that run its entry fastest here (:func:`pick_flags`): every candidate compiled at once
+    (the cores are otherwise idle during a build), each path timed about 30 ms per candidate, the choices
+    remembered in ``directory/flags.json`` per CPU, compiler and source (with the times, us per iteration, for
+    whoever wonders why; the inputs are not part of the key: the first build's decide). Returns {path: (library,
+    extra flags)}; the libraries of different picks compute the same bits."""
+    source = kernels + bench
+    key = (f"v{TUNE_VERSION}:{_cpu_tag()}:{compiler(cc)}:{name}:{hashlib.sha256(source.encode()).hexdigest()[:16]}:"
+           f"{blk}")  # fmt: skip
     memo = directory / "flags.json"
-    known = _read_memo(memo)
-    entry = known.get(key)
-    extra = tuple(entry.get("extra", ())) if isinstance(entry, dict) else None
-    if extra in FLAG_CANDIDATES:  # remembered (and still a candidate)
-        return build(source, name, directory, cc, blk, extra), extra
+    entry = _read_memo(memo).get(key)
+    picks = entry.get("extra") if isinstance(entry, dict) else None
+    if isinstance(picks, dict) and all(tuple(picks.get(p, ["?"])) in FLAG_CANDIDATES for p in paths):
+        libs = _build_all(source, name, directory, cc, blk, [picks[p] for p in paths])  # remembered
+        return {p: (lib, tuple(picks[p])) for p, lib in zip(paths, libs, strict=True)}
     if not is_gcc(cc):
-        return build(source, name, directory, cc, blk), ()
+        lib = build(source, name, directory, cc, blk)
+        return {p: (lib, ()) for p in paths}
     try:
         libs = _build_all(source, name, directory, cc, blk, FLAG_CANDIDATES)
     except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
-        return build(source, name, directory, cc, blk), ()
-    fns = []
-    for lib in libs:
-        fn = _bench(lib, "jm_bench_chain")
-        fn(50)  # the code's pages in
-        fns.append(fn)
-    t0 = time.perf_counter()
-    fns[0](200)
-    iters = int(min(max(3e-3 / max((time.perf_counter() - t0) / 200, 1e-9), 200), 50_000))  # ~3 ms a sample
-    times = [math.inf] * len(fns)
-    # In turns, minima, for about 60 ms: the host's noise meets every candidate, and a just-finished XLA compile's
-    # worker threads (which spin a while on the cores) have stopped by the later rounds (seen: a first process's
-    # two chains both 50 % slow over its first 7 short rounds).
-    for r in range(10):
-        for i in range(len(fns)) if r % 2 == 0 else reversed(range(len(fns))):
-            t0 = time.perf_counter()
-            fns[i](iters)
-            times[i] = min(times[i], (time.perf_counter() - t0) / iters)
-    best = pick_flags(times)
-    _write_memo(memo, key, {"extra": list(FLAG_CANDIDATES[best]), "chain_us": [t * 1e6 for t in times],
+        lib = build(source, name, directory, cc, blk)
+        return {p: (lib, ()) for p in paths}
+    times = _time_paths(libs, paths, inputs)
+    best = {p: pick_flags(times[p]) for p in paths}
+    _write_memo(memo, key, {"extra": {p: list(FLAG_CANDIDATES[best[p]]) for p in paths},
+                            "us": {p: [t * 1e6 for t in times[p]] for p in paths},
                             "candidates": [list(e) for e in FLAG_CANDIDATES]})  # fmt: skip
-    return libs[best], FLAG_CANDIDATES[best]
+    return {p: (libs[best[p]], FLAG_CANDIDATES[best[p]]) for p in paths}
 
 
 _BENCH = r"""

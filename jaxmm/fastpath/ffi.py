@@ -17,6 +17,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import c, namespaces
 from .closed_form import ClosedForm
@@ -105,16 +106,20 @@ def lanes_for(form: ClosedForm, directory: Path, cc: str | None = None) -> int:
     return c.choose_lanes(form.c_source, f"{form.name}_all_block", n_in, n_out, directory, cc)
 
 
-def _build(form: ClosedForm, source: str, name: str, directory: Path, cc: str | None) -> tuple[Path, tuple]:
-    """(library, extra flags) of ``source`` (``form``'s kernels and any built on them) at ``form``'s lane width,
-    with the compiler flags that run ``form``'s fused RK4 step fastest here where it has one
-    (:func:`jaxmm.fastpath.c.build_tuned`)."""
+def _build(form: ClosedForm, source: str, name: str, directory: Path, cc: str | None, bench: str | None = None,
+           paths=("chain",), inputs=None) -> dict:  # fmt: skip
+    """{path: (library, extra flags)} of ``source`` (``form``'s kernels and any built on them) at ``form``'s lane
+    width, with the compiler flags that run each path's timing entry fastest here
+    (:func:`jaxmm.fastpath.c.build_tuned`; ``bench``: its entries, by default the chain of ``form``'s fused RK4
+    step, where it has one; else no tuning)."""
     blk = lanes_for(form, directory, cc)
-    if not form.has_step:
-        return c.build(source, name, directory, cc, blk), ()
-    n_in, n_out = _n_scalars(form)
-    return c.build_tuned(source, name, directory, cc, blk, f"{form.name}_step_block", n_in + 1, n_out,
-                         c._size(form.out_shapes[0]))  # fmt: skip
+    if bench is None:
+        if not form.has_step:
+            lib = c.build(source, name, directory, cc, blk)
+            return {p: (lib, ()) for p in paths}
+        n_in, n_out = _n_scalars(form)
+        bench = c.chain_bench(f"{form.name}_step_block", n_in + 1, n_out, c._size(form.out_shapes[0]))
+    return c.build_tuned(source, name, directory, cc, blk, bench, paths, inputs)
 
 
 def _registered(form: ClosedForm, lib: Path, flags: tuple) -> Kernels:
@@ -131,7 +136,7 @@ def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> K
     """
     if not form.has_c:
         raise c.BuildError(f"{form.name}: no C kernel (an input or output is not float64)")
-    return _registered(form, *_build(form, form.c_source, form.name, directory, cc))
+    return _registered(form, *_build(form, form.c_source, form.name, directory, cc)["chain"])
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -228,11 +233,18 @@ class StepsKernel:
         return tuple(f(*ins))
 
 
-def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, rows=(1,)):
+def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str | None = None, rows=(1,),
+                     single: bool = False, inputs=None):  # fmt: skip
     """``rhs``'s Kernels and its multi-step kernels with ``upd`` (its summaries' update) for each number of save
     intervals per call in ``rows``: one library, so the closed loop's block functions are compiled once (a
     compile of the (nh,nh) dynamic loop takes seconds). Returns (Kernels, {rows: StepsKernel}); raises
-    :class:`jaxmm.fastpath.c.BuildError` as build_kernels."""
+    :class:`jaxmm.fastpath.c.BuildError` as build_kernels.
+
+    The library is tuned for two paths (:func:`jaxmm.fastpath.c.build_tuned` on the first kernel of ``rows``,
+    :func:`jaxmm.fastpath.c.steps_bench`): a single rollout (``single``: the runs of a batch of 1) and a batch;
+    each gets the flags that run it fastest here, maybe two builds of the same source (the same bits either way).
+    ``inputs``: one rollout's closed-loop inputs (x, then the rhs form's other arguments, flattened, float64) to
+    time on; default 0.3 + 0.01 i."""
     if not (rhs.has_c and upd.has_c):
         raise c.BuildError(f"{rhs.name}/{upd.name}: no C kernel (an input or output is not float64 or int32)")
     names = {m: f"{rhs.name}__{upd.name}_steps{m}" for m in rows}
@@ -241,7 +253,16 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
     for m, name in names.items():
         source += c.steps_source(name, rhs.name, upd.name, rhs.in_shapes, rhs.out_shapes, upd.in_shapes,
                                  upd.out_shapes, m, time_lanes=lanes)  # fmt: skip
-    lib, flags = _build(rhs, source, f"{rhs.name}__{upd.name}", directory, cc)
+    n_x, n_in = c._size(rhs.in_shapes[0]), _n_scalars(rhs)[0]
+    n_acc, n_tau = sum(map(c._size, upd.out_shapes)), c._size(rhs.out_shapes[1])
+    bench = c.steps_bench(names[rows[0]], n_x, n_in - n_x, n_acc, n_tau, rows[0])
+    if inputs is None:
+        inputs = 0.3 + 0.01 * np.arange(n_in)
+    inputs = np.asarray(inputs, np.float64).ravel()
+    if inputs.size != n_in:
+        raise ValueError(f"{rhs.name}: {inputs.size} inputs to time on, its kernels take {n_in}")
+    picks = _build(rhs, source, f"{rhs.name}__{upd.name}", directory, cc, bench, c.STEPS_BENCH_PATHS, inputs)
+    lib, flags = picks["one" if single else "block"]
     kern = _registered(rhs, lib, flags)
     steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name,
                             time_lanes=lanes)
