@@ -184,14 +184,15 @@ def test_one_rollout_equals_its_row_of_a_batch_bit_for_bit(name, mode):
         assert all(disagree) and carried == 0
 
 
-@pytest.mark.parametrize("after", [0, 4, 6, 9])
+@pytest.mark.parametrize("after", [0, 3, 4, 6, 9])
 def test_a_mismatch_in_the_lanes_is_redone_on_the_standard_path(after):
     """The single-rollout path's fallback, which agreeing blocks never take: a mismatch injected at the ``after``-th
-    step the lanes carry (save intervals of 10 steps, carried in groups of 4, 4 and 2: 0 and 4 start a group, 6
-    is inside one, 9 ends an interval's short group) makes the kernel redo that step from its start as a standard
-    step, finish on the standard path and not try the lanes again in this process; the result still equals the
-    batch's row bit for bit (a redo that did not restart from the step's start, or lost or repeated a step's
-    summary update, would not)."""
+    step the lanes carry (save intervals of 10 steps, one call for all of them, carried in groups of 4 that run on
+    across interval starts: 0 and 4 start a group, 3 ends one (the step whose stage 1 the all-outputs call gives),
+    6 is inside one, 9 ends an interval inside a group) makes the kernel redo that step from its start as a
+    standard step, finish on the standard path and not try the lanes again in this process; the result still
+    equals the batch's row bit for bit (a redo that did not restart from the step's start, or lost or repeated a
+    step's summary update, would not)."""
     S = jaxmm.get_system("nhh")
     x0 = np.asarray(S.paper_state()) + np.random.default_rng(7).normal(0.0, 0.05, (2, S.n_x))
     sim = jaxmm.Simulator("nhh", t_final=0.05, dt=1e-3, mode="dynamic", save_dt=1e-2, settings=SETTINGS)

@@ -155,10 +155,12 @@ LANES_PAY = 1.45  # see time_lanes_pay
 def time_lanes_pay(source: str, rhs: str) -> bool:
     """Whether the single-rollout path of kernels/steps.c.in pays for the closed loop ``rhs`` of ``source`` (of
     :func:`~.c_print.pair_source`, which then gives its two blocks one body): it trades BLK - 1 all-outputs
-    calls per BLK steps for BLK xdot-only ones, a gain where the all-outputs block costs more than about 4/3 of
-    the xdot-only one. Judged by operation counts (LANES_PAY = 1.45: a margin over 4/3). Measured on one rollout:
-    (nh,h) kinematic (ratio 1.9) 0.59 -> 0.54 us per step; (nh,nh) kinematic (1.2) 1.03 -> 1.06 with the path, so
-    left out; the dynamic loops (2.6 (nh,h), 1.5 (nh,nh)) since their blocks share a body: BENCHMARKS.md."""
+    calls per BLK steps for BLK - 1 xdot-only ones, and the one body costs every xdot-only call a few per cent.
+    Judged by operation counts (LANES_PAY = 1.45). Measured on one rollout with the path's first form (which took
+    one xdot-only call more per BLK steps, so paid only above about 4/3): (nh,h) kinematic (ratio 1.9) 0.59 ->
+    0.54 us per step; (nh,nh) kinematic (1.2) 1.03 -> 1.06 with the path, so left out (with the present form its
+    saving, 3 x 0.2 of ~17 xdot-only calls per 4 steps, about matches the one body's cost: not measured); the
+    dynamic loops (2.6 (nh,h), 1.5 (nh,nh)) since their blocks share a body: BENCHMARKS.md."""
     m = re.search(rf"^/\* {re.escape(rhs)}: operations: first (\d+), all (\d+) \*/$", source, re.M)
     if m is None:
         raise ValueError(f"{rhs}: no operation counts in the generated source (not of pair_source?)")
