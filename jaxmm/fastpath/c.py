@@ -452,7 +452,8 @@ def _write_memo(path: Path, key: str, value):
 
 def _time_paths(libs, paths, inputs) -> dict:
     """{path: [seconds per iteration of ``jm_bench_{path}`` in each of ``libs``]}: in turns, minima, about 3 ms a
-    sample and 10 rounds per path, ``inputs`` (if any) written to each library's ``jm_bench_inputs`` first."""
+    sample and 10 rounds per path (so about 30 ms per candidate and path), ``inputs`` (if any) written to each
+    library's ``jm_bench_inputs`` first."""
     import time
 
     times = {}
@@ -462,12 +463,17 @@ def _time_paths(libs, paths, inputs) -> dict:
             if inputs is not None:
                 (ctypes.c_double * len(inputs)).in_dll(ctypes.CDLL(str(lib)), "jm_bench_inputs")[:] = list(inputs)
             fn = _bench(lib, f"jm_bench_{path}")
-            fn(2)  # the code's pages in
+            fn(1)  # the code's pages in
             fns.append(fn)
-        t0 = time.perf_counter()
-        fns[0](4)
-        per = max((time.perf_counter() - t0) / 4, 1e-9)
-        iters = int(min(max(3e-3 / per, 2), 50_000))  # ~3 ms a sample
+        iters = 1
+        while True:  # as many iterations as take ~3 ms (a chain step: microseconds; a kernel call: 0.1 ms)
+            t0 = time.perf_counter()
+            fns[0](iters)
+            took = time.perf_counter() - t0
+            if took >= 1e-3 or iters >= 50_000:
+                break
+            iters *= 2
+        iters = int(min(max(3e-3 * iters / max(took, 1e-9), 1), 50_000))
         best = [math.inf] * len(fns)
         # In turns, minima: the host's noise meets every candidate, and a just-finished XLA compile's worker
         # threads (which spin a while on the cores) have stopped by the later rounds (seen: a first process's
@@ -503,12 +509,13 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: i
     if isinstance(picks, dict) and all(tuple(picks.get(p, ["?"])) in FLAG_CANDIDATES for p in paths):
         libs = _build_all(source, name, directory, cc, blk, [picks[p] for p in paths])  # remembered
         return {p: (lib, tuple(picks[p])) for p, lib in zip(paths, libs, strict=True)}
-    if not is_gcc(cc):
-        lib = build(source, name, directory, cc, blk)
-        return {p: (lib, ()) for p in paths}
-    try:
-        libs = _build_all(source, name, directory, cc, blk, FLAG_CANDIDATES)
-    except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
+    libs = None
+    if is_gcc(cc):
+        try:
+            libs = _build_all(source, name, directory, cc, blk, FLAG_CANDIDATES)
+        except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
+            pass
+    if libs is None:  # another compiler, or one that rejects the flags
         lib = build(source, name, directory, cc, blk)
         return {p: (lib, ()) for p in paths}
     times = _time_paths(libs, paths, inputs)
