@@ -9,6 +9,7 @@ system and mode, with an exact model and under model mismatch.
 
 import dataclasses
 import json
+import platform
 import shutil
 import subprocess
 
@@ -516,6 +517,38 @@ def test_a_multi_step_library_is_tuned_per_path(tmp_path, monkeypatch):
     monkeypatch.setattr(C, "_time_paths", lambda *a: pytest.fail("timed again"))
     again = _sim_in(tmp_path / "split").run(x0=x0[1])  # a new Simulator: its fields built anew, from the memo
     np.testing.assert_array_equal(again.state, one.state)
+
+
+def _eval_instructions(asm: str, name: str) -> list[str]:
+    """The instruction lines of function ``name`` in GCC's assembly output ``asm``."""
+    body = asm.split(f"\n{name}:\n", 1)[1].split("\t.size\t", 1)[0]
+    return [ln for ln in body.splitlines() if ln.startswith("\t") and not ln.startswith("\t.")]
+
+
+@needs_c
+def test_eight_lane_kernels_compile_to_512_bit_vectors_for_avx512(tmp_path):
+    """No AVX-512 CPU here, so compiled, not run: the (nh,h) kinematic loop's kernels at 8 lanes, with the command
+    c.build uses but for ``-march=skylake-avx512`` (an AVX-512 CPU whose tuning prefers 256-bit vectors) in place of
+    native, compile (nothing in the prelude is AVX2-only), their block function works on zmm registers and takes
+    about as many instructions as at 4 lanes (c.vector_flags; without it GCC 12 split the 8-lane arithmetic into
+    256-bit halves: 1725 instructions against 737, 746 at 4 lanes)."""
+    if not C.is_gcc(SETTINGS.cc) or "x86" not in platform.machine().lower():
+        pytest.skip("GCC for x86 (the 512-bit question is x86's)")
+    S_ = jaxmm.NHH
+    form = _form(S_, "kinematic", (S_.paper_state(), (S_.paper_gains(), S_.Params(), S_.Params(), S_.paper_task())))
+    counts = {}
+    for blk in (4, 8):
+        cmd, source, _ = C._target(form.c_source, "avx512", tmp_path, SETTINGS.cc, blk)
+        assert ("-mprefer-vector-width=512" in cmd) is (blk == 8)
+        src = tmp_path / f"k{blk}.c"
+        src.write_text(source)
+        cmd = [("-march=skylake-avx512" if f == "-march=native" else f) for f in cmd if f != "-shared"]
+        subprocess.run([*cmd, "-S", str(src), "-o", str(tmp_path / f"k{blk}.s")], check=True, capture_output=True)
+        body = _eval_instructions((tmp_path / f"k{blk}.s").read_text(), f"{form.name}_eval")
+        counts[blk] = len(body)
+        if blk == 8:
+            assert sum("%zmm" in ln for ln in body) > len(body) / 2
+    assert counts[8] < 1.2 * counts[4], counts
 
 
 @needs_c

@@ -246,9 +246,10 @@ def _cpu_tag() -> str:
 
 def lane_widths(flags: str | None = None) -> tuple[int, ...]:
     """The rollouts-per-vector (BLK) worth trying on this CPU, by its widest float64 SIMD registers: AVX-512 (8
-    lanes) tries 4 and 8 (a value in one zmm register, or in one ymm: 4 was faster on an AVX-512 Xeon, but that is
-    measured per kernel, see choose_lanes); AVX/AVX2 (4 lanes) uses 4 (8, two registers per value, measured 3x
-    slower: spills; 2 measured 1.8x slower); 128-bit SIMD (SSE2, NEON) tries 2 and 4."""
+    lanes) tries 4 and 8 (a value in one zmm register, or in one ymm: 4 was faster on an AVX-512 Xeon in session 4,
+    before the 8-lane builds got :func:`vector_flags`, so measured per kernel, see choose_lanes); AVX/AVX2 (4
+    lanes) uses 4 (8, two registers per value, measured 3x slower: spills; 2 measured 1.8x slower); 128-bit SIMD
+    (SSE2, NEON) tries 2 and 4."""
     words = set((flags if flags is not None else cpu_flags()).replace(":", " ").split())
     if "avx512f" in words:
         return (4, 8)
@@ -261,6 +262,18 @@ class BuildError(RuntimeError):
     """No C compiler, or it failed (the message carries its output)."""
 
 
+def vector_flags(blk: int) -> tuple[str, ...]:
+    """Compiler flags for vectors of ``blk`` doubles. On x86, 512-bit ones (8 lanes, an AVX-512 CPU's second choice)
+    get ``-mprefer-vector-width=512``: GCC's tuning for AVX-512 CPUs prefers 256 bits and then splits much of the
+    vector extensions' arithmetic and mask logic into halves (the (nh,nh) dynamic block function built for
+    ``-march=icelake-server`` at 8 lanes: 6518 instructions, 3274 with the flag, 3303 at 4 lanes; (nh,h) kinematic
+    for ``skylake-avx512``: 1725, 737 and 746; compiled, not run: no such CPU here, tests/test_fast.py). Where
+    there are no 512-bit registers the flag changes nothing (the same machine code on AVX2)."""
+    if blk * 8 > 32 and platform.machine().lower() in ("x86_64", "amd64", "i386", "i686"):
+        return ("-mprefer-vector-width=512",)
+    return ()
+
+
 def _target(kernels: str, name: str, directory: Path, cc: str | None, blk: int, extra=()) -> tuple[list, str, Path]:
     """(compiler command, full source, library path) of :func:`build`."""
     import jax.ffi
@@ -269,7 +282,7 @@ def _target(kernels: str, name: str, directory: Path, cc: str | None, blk: int, 
     cc = compiler(cc)
     if cc is None:
         raise BuildError("no C compiler found (set JAXMM_CC or CC)")
-    cmd = [*cc.split(), *_FLAGS, *extra, f"-I{jax.ffi.include_dir()}"]
+    cmd = [*cc.split(), *_FLAGS, *vector_flags(blk), *extra, f"-I{jax.ffi.include_dir()}"]
     key = hashlib.sha256(f"{source}\n{cmd}\n{_cpu_tag()}".encode()).hexdigest()[:16]
     return cmd, source, directory / f"{name}_{key}.so"
 
