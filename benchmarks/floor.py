@@ -1,7 +1,7 @@
 """The machine's floor: the generated closed-loop formulas in a plain C program, RK4, no summaries.
 
     .venv/bin/python benchmarks/floor.py --systems nhh,nhnh --modes dynamic,kinematic --steps 2000 \
-        --batch 4096 --threads 2 [--reps 3] [--floor-steps 20000] [--order blocks] [--json PATH]
+        --batch 4096 --threads 2 [--reps 3] [--floor-steps 20000] [--order blocks] [--blk 4] [--json PATH]
 
 A tiny smoke run: ``benchmarks/floor.py --systems nhh --modes kinematic --steps 10 --batch 8 --threads 2 --reps 1
 --floor-steps 10 --check-steps 10``.
@@ -65,6 +65,12 @@ class Generated(NamedTuple):
     in_values: np.ndarray  # every input at the paper values: the state, then gains, parameters, task leaves
     start: object  # start(x0s (B, n_x)) -> the states rollouts start from (kinematic: velocities = zeta_r)
     n_temporaries: int
+    cflags: tuple = ()  # compiler flags of this vector width (jaxmm.fastpath.c.vector_flags)
+
+    @property
+    def blk(self) -> int:
+        """Rollouts per vector (the prelude's BLK)."""
+        return int(re.search(r"#define BLK (\d+)", self.prelude).group(1))
 
 
 # A C clock for the benchmarks' programs (floor, kernel_cost, steps_cost): the headers and now() in seconds.
@@ -117,9 +123,10 @@ def paper_loop(system_name: str, mode: str, initial: bool = False) -> PaperLoop:
     return PaperLoop(system=S, x0=x0, args=(g, p, t), form=cf, in_values=vals, settings=settings)
 
 
-def generated_c(system_name: str, mode: str) -> Generated:
+def generated_c(system_name: str, mode: str, blk: int | None = None) -> Generated:
     """The adapter: every use of jaxmm's internals (closed form, C printer, prelude) is here, so that a
-    change to the generated path's API is fixed in one place."""
+    change to the generated path's API is fixed in one place. ``blk``: rollouts per vector (None: the
+    prelude's default, 4)."""
     import jax
     import jax.numpy as jnp
 
@@ -141,9 +148,10 @@ def generated_c(system_name: str, mode: str) -> Generated:
     else:
         raise SystemExit(f"{system_name} {mode}: {block} not found in the generated C source")
     init = jax.jit(jax.vmap(lambda x: S.initial_state(x, g, p, t, mode)))
-    return Generated(source=source, prelude=c.PRELUDE_HEADER, block=block, include_dirs=[jax.ffi.include_dir()],
+    blk = c.BLK if blk is None else int(blk)
+    return Generated(source=source, prelude=c.prelude_header(blk), block=block, include_dirs=[jax.ffi.include_dir()],
                      n_x=int(x0.size), in_values=vals, start=lambda xs: np.asarray(init(jnp.asarray(xs))),
-                     n_temporaries=cf.n_temporaries)  # fmt: skip
+                     n_temporaries=cf.n_temporaries, cflags=tuple(c.vector_flags(blk)))  # fmt: skip
 
 
 MAIN = r"""
@@ -317,11 +325,11 @@ def build(gen: Generated, directory: str) -> tuple[str, float]:
     main = string.Template(MAIN).substitute(
         NX=gen.n_x, NIN=len(gen.in_values), BASE=", ".join(map(_c_double, gen.in_values)), BLOCK=gen.block
     )
-    src, exe = os.path.join(directory, f"{gen.block}.c"), os.path.join(directory, gen.block)
+    src, exe = os.path.join(directory, f"{gen.block}_{gen.blk}.c"), os.path.join(directory, f"{gen.block}_{gen.blk}")
     with open(src, "w") as f:
         f.write(gen.prelude + gen.source + main)
     t0 = time.perf_counter()
-    cmd = [*compiler().split(), *CFLAGS, *(f"-I{d}" for d in gen.include_dirs), src, "-o", exe, "-lm"]
+    cmd = [*compiler().split(), *CFLAGS, *gen.cflags, *(f"-I{d}" for d in gen.include_dirs), src, "-o", exe, "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
@@ -362,9 +370,9 @@ def reference_end(system_name, mode, x0s, steps, dt):
 
 def one(system_name, mode, a, directory):
     t0 = time.perf_counter()
-    gen = generated_c(system_name, mode)
+    gen = generated_c(system_name, mode, a.blk)
     t_derive = time.perf_counter() - t0
-    blk = int(re.search(r"#define BLK (\d+)", gen.prelude).group(1))
+    blk = gen.blk
     if a.batch % blk:
         raise SystemExit(f"--batch must be a multiple of BLK = {blk}")
     exe, t_cc = build(gen, directory)
@@ -401,6 +409,7 @@ def main():
     ap.add_argument("--reps", type=int, default=3, help="timed runs after the warm-up (best and median)")
     ap.add_argument("--floor-steps", type=int, default=20000, help="RK4 steps of the batch-1 floor (one vector)")
     ap.add_argument("--dt", type=float, default=1e-3)
+    ap.add_argument("--blk", type=int, help="rollouts per vector (default 4; an AVX-512 CPU: try 8 too)")
     ap.add_argument(
         "--order",
         choices=("blocks", "steps"),

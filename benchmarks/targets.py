@@ -1,7 +1,8 @@
 """The performance issue's targets, measured side by side in one run: jaxmm against the machine's floor.
 
     .venv/bin/python benchmarks/targets.py [--systems nhh,nhnh] [--modes dynamic,kinematic] [--batch 4096]
-        [--steps 1000] [--rounds 5] [--roa 64] [--roa-t 20] [--roa-rounds 2] [--skip-roa] [--json PATH]
+        [--steps 1000] [--rounds 5] [--roa 64] [--roa-t 20] [--roa-rounds 2] [--skip-roa] [--floor-blk 4,8]
+        [--json PATH]
 
 A smoke run: ``benchmarks/targets.py --systems nhh --modes kinematic --batch 64 --steps 50 --rounds 1 --roa 4
 --roa-t 0.05 --roa-rounds 1``.
@@ -9,7 +10,9 @@ A smoke run: ``benchmarks/targets.py --systems nhh --modes kinematic --batch 64 
 For each system and mode (one process, so the ratios compare like with like on the machine at hand):
 
 - the floor (:mod:`floor`, this folder: the generated xdot formulas in a plain C RK4 program, -O3 -ffast-math,
-  OpenMP) at ``--batch`` on 2 threads, and its batch-1 cost (one RK4 step of one vector on one thread);
+  OpenMP) at ``--batch`` on 2 threads, and its batch-1 cost (one RK4 step of one vector on one thread); built at
+  every vector width jaxmm's kernels choose from on this CPU (AVX-512: 4 and 8 doubles; ``--floor-blk``), each
+  figure the fastest width's;
 - ``Simulator(system, mode=...)`` (the default path: the multi-step C kernel with the summaries folded in),
   batch ``--batch``, both cores (``jaxmm.use_host_devices(2)``), us per rollout-step (warm);
 - one rollout (batch 1) of the paper scenario, 20 s at dt 1e-3 saving every 0.01 s (what ``jaxmm simulate``
@@ -45,6 +48,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 import jaxmm  # noqa: E402
+from jaxmm.fastpath import c as fastpath_c  # noqa: E402
 
 jaxmm.use_host_devices(2)
 
@@ -73,14 +77,25 @@ def timed(fn):
     return time.perf_counter() - t0
 
 
-def measure(system, mode, batch, steps, rounds, directory, settings):
-    """One system and mode: the floor and jaxmm, batch ``batch`` and batch 1, measured ``rounds`` times round
-    robin (floor, jaxmm, floor, jaxmm, ...), each figure the minimum over the rounds. Host noise comes and goes
-    over seconds to minutes on shared machines (the floor alone moved by 40 % between runs minutes apart); taken
-    in turns, both sides see the same quiet moments, so the ratio of minima is what one quiet run would give."""
-    gen = floor.generated_c(system, mode)
-    exe, _ = floor.build(gen, directory)
-    x0s = floor.initial_states(gen, batch)
+def floors(system, mode, directory, widths):
+    """The floor program of ``system`` and ``mode`` at each vector width of ``widths``: [(Generated, exe)]. Where
+    the CPU offers two (AVX-512: 4 and 8 doubles), each floor figure is the faster width's, as jaxmm's kernels
+    take the faster too (:func:`jaxmm.fastpath.c.choose_lanes`)."""
+    out = []
+    for w in widths:
+        gen = floor.generated_c(system, mode, blk=w)
+        out.append((gen, floor.build(gen, directory)[0]))
+    return out
+
+
+def measure(system, mode, batch, steps, rounds, directory, settings, widths):
+    """One system and mode: the floor (the fastest of ``widths``) and jaxmm, batch ``batch`` and batch 1, measured
+    ``rounds`` times round robin (floor, jaxmm, floor, jaxmm, ...), each figure the minimum over the rounds. Host
+    noise comes and goes over seconds to minutes on shared machines (the floor alone moved by 40 % between runs
+    minutes apart); taken in turns, both sides see the same quiet moments, so the ratio of minima is what one quiet
+    run would give."""
+    progs = floors(system, mode, directory, widths)
+    x0s = floor.initial_states(progs[0][0], batch)
     n1 = 20000
     sim = jaxmm.Simulator(system, t_final=steps * 1e-3, dt=1e-3, mode=mode, settings=settings)
     one = jaxmm.Simulator(system, t_final=20.0, dt=1e-3, mode=mode, save_dt=0.01, settings=settings)
@@ -89,18 +104,21 @@ def measure(system, mode, batch, steps, rounds, directory, settings):
     fl2 = big = fl1 = t1 = float("inf")
     for _ in range(rounds):
         # reps=2: the floor program's best of two (its first pass pays page faults and thread start).
-        fl2 = min(fl2, floor.run_floor(exe, gen.start(x0s), threads=2, steps=steps, reps=2, dt=1e-3)[0])
+        for gen, exe in progs:
+            fl2 = min(fl2, floor.run_floor(exe, gen.start(x0s), threads=2, steps=steps, reps=2, dt=1e-3)[0])
         big = min(big, timed(lambda: sim.run(x0=x0s)))
-        fl1 = min(fl1, floor.run_floor(exe, gen.start(x0s[:4]), threads=1, steps=n1, reps=2, dt=1e-3)[0])
+        for gen, exe in progs:  # one vector: BLK rollouts
+            fl1 = min(fl1, floor.run_floor(exe, gen.start(x0s[: gen.blk]), threads=1, steps=n1, reps=2, dt=1e-3)[0])
         t1 = min(t1, timed(one.run), timed(one.run))
     fl2, big = fl2 / (batch * steps) * 1e6, big / (batch * steps) * 1e6
     fl1 = fl1 / n1 * 1e6
-    return dict(system=system, mode=mode, batch=batch, rounds=rounds, rhs=sim.rhs_kind, floor_us=fl2, sim_us=big,
+    return dict(system=system, mode=mode, batch=batch, rounds=rounds, floor_blk=list(widths), rhs=sim.rhs_kind,
+                floor_us=fl2, sim_us=big,
                 ratio=big / fl2, floor_vector_step_us=fl1, batch1_step_us=t1 / one.n_steps * 1e6,
                 batch1_rollout_ms=t1 * 1e3, batch1_ratio=(t1 / one.n_steps * 1e6) / fl1)  # fmt: skip
 
 
-def roa(n, t, rounds, directory, settings):
+def roa(n, t, rounds, directory, settings, widths):
     """The user-facing row: a cold sweep once, then ``rounds`` warm sweeps, each between a run of the floor (the
     (nh,nh) dynamic program on 2 threads, batch n*n, 1000 steps) and one ``Simulator`` batch of the same n*n
     rollouts over the same t seconds (the "one big batch" the sweep runner should not lose against); each figure
@@ -111,9 +129,8 @@ def roa(n, t, rounds, directory, settings):
 
     spec = parse_spec(ROA_SPEC.format(n=n, t=t), "roa.toml")
     cold = Settings(cache_dir=os.path.join(directory, "cold_cache"), xla_cache="0")
-    gen = floor.generated_c("nhnh", "dynamic")
-    exe, _ = floor.build(gen, directory)
-    x0s = floor.initial_states(gen, spec.n_runs)
+    progs = floors("nhnh", "dynamic", directory, widths)
+    x0s = floor.initial_states(progs[0][0], spec.n_runs)
     fl_steps = 1000
     big = jaxmm.Simulator("nhnh", t_final=t, dt=1e-3, mode="dynamic", save_dt=t, settings=settings)
 
@@ -124,8 +141,9 @@ def roa(n, t, rounds, directory, settings):
     out = dict(cold_s=sweep("cold"), warm_s=float("inf"), floor_step_s=float("inf"), batch_s=float("inf"))
     big.run(x0=x0s)  # compile outside the rounds (a batch's shape is part of what is compiled)
     for r in range(rounds):
-        fl = floor.run_floor(exe, gen.start(x0s), threads=2, steps=fl_steps, reps=2, dt=1e-3)[0]
-        out["floor_step_s"] = min(out["floor_step_s"], fl / (spec.n_runs * fl_steps))
+        for gen, exe in progs:
+            fl = floor.run_floor(exe, gen.start(x0s), threads=2, steps=fl_steps, reps=2, dt=1e-3)[0]
+            out["floor_step_s"] = min(out["floor_step_s"], fl / (spec.n_runs * fl_steps))
         out["warm_s"] = min(out["warm_s"], sweep(f"warm{r}"))
         out["batch_s"] = min(out["batch_s"], timed(lambda: big.run(x0=x0s)))
     steps = spec.n_runs * round(t / 1e-3)
@@ -169,16 +187,19 @@ def main():
     ap.add_argument("--skip-roa", action="store_true")
     ap.add_argument("--rounds", type=int, default=5, help="round-robin rounds per system and mode (minima)")
     ap.add_argument("--roa-rounds", type=int, default=2, help="warm sweeps, each beside the floor and one batch")
+    ap.add_argument("--floor-blk", help="vector widths of the floor, comma-separated (default: those jaxmm's kernels "
+                    "choose from on this CPU, jaxmm.fastpath.c.lane_widths; the fastest counts)")  # fmt: skip
     ap.add_argument("--json")
     a = ap.parse_args()
+    widths = [int(w) for w in a.floor_blk.split(",")] if a.floor_blk else list(fastpath_c.lane_widths())
     info = floor.cpu_info()
-    print(f"# {info}", flush=True)
+    print(f"# {info}; floor vector widths {widths}", flush=True)
     rows, result = [], {}
     with tempfile.TemporaryDirectory() as d:
         settings = jaxmm.Settings(cache_dir=os.environ.get("JAXMM_CACHE_DIR") or os.path.join(d, "cache"))
         for s in a.systems.split(","):
             for m in a.modes.split(","):
-                r = measure(s, m, a.batch, a.steps, a.rounds, d, settings)
+                r = measure(s, m, a.batch, a.steps, a.rounds, d, settings, widths)
                 rows.append(r)
                 print(f"{s:5s} {m:9s} batch {a.batch}: jaxmm {r['sim_us']:.3f} us/rollout-step, floor "
                       f"{r['floor_us']:.3f} -> {r['ratio']:.2f}x | batch 1: {r['batch1_step_us']:.2f} us/step "
@@ -186,7 +207,7 @@ def main():
                       f"{r['floor_vector_step_us']:.2f} -> {r['batch1_ratio']:.2f}x", flush=True)  # fmt: skip
         result["rows"] = rows
         if not a.skip_roa:
-            r = roa(a.roa, a.roa_t, a.roa_rounds, d, settings)
+            r = roa(a.roa, a.roa_t, a.roa_rounds, d, settings, widths)
             result["roa"] = r
             print(f"ROA {a.roa}x{a.roa} (nh,nh) dynamic {a.roa_t:g} s: warm {r['warm_s']:.1f} s, cold "
                   f"{r['cold_s']:.1f} s, floor {r['floor_s']:.1f} s -> warm {r['warm_ratio']:.2f}x, cold "
