@@ -41,12 +41,15 @@ from jaxmm.fastpath import c  # noqa: E402
 jaxmm.use_host_devices(2)
 
 
-def pair(system, mode, batch_x0, cache: Path, extra):
+def pair(system, mode, batch_x0, cache: Path, extra, lanes=None):
     """The (batch 1, batch) Simulators on ``cache``, built (and run once) with FLAG_CANDIDATES = (extra,) where
-    ``extra`` is not None (so build_tuned builds just that), else the tuned picks."""
-    saved = c.FLAG_CANDIDATES
+    ``extra`` is not None (so build_tuned builds just that), else the tuned picks; at ``lanes`` rollouts per vector
+    where given (c.lane_widths offering just that), else at the width jaxmm chooses here."""
+    saved, saved_widths = c.FLAG_CANDIDATES, c.lane_widths
     if extra is not None:
         c.FLAG_CANDIDATES = (tuple(extra),)
+    if lanes is not None:
+        c.lane_widths = lambda flags=None: (lanes,)
     try:
         st = jaxmm.Settings(cache_dir=cache)
         one = jaxmm.Simulator(system, t_final=20.0, dt=1e-3, mode=mode, save_dt=0.01, settings=st)
@@ -54,7 +57,7 @@ def pair(system, mode, batch_x0, cache: Path, extra):
         one.run()
         big.run(x0=batch_x0)
     finally:
-        c.FLAG_CANDIDATES = saved
+        c.FLAG_CANDIDATES, c.lane_widths = saved, saved_widths
     return one, big
 
 
@@ -66,20 +69,26 @@ def main():
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--cflags", action="append", default=[], metavar="FLAGS",
                     help="a variant built with exactly these flags on top of _FLAGS (repeatable)")  # fmt: skip
+    ap.add_argument("--lanes", action="append", type=int, default=[], metavar="N",
+                    help="a variant built at N rollouts per vector, flags tuned (repeatable)")  # fmt: skip
     a = ap.parse_args()
     S = jaxmm.get_system(a.system)
     rng = np.random.default_rng(0)
     x0 = np.asarray(S.paper_state())[None, :] * (1.0 + rng.uniform(-1e-2, 1e-2, (a.batch, 1)))
     source = jaxmm.Settings.from_env().closed_form_dir
-    variants = [("tuned", None), *((f or "(_FLAGS alone)", f.split()) for f in a.cflags)]
+    variants = [
+        ("tuned", None, None),
+        *((f or "(_FLAGS alone)", f.split(), None) for f in a.cflags),
+        *((f"{n} lanes, tuned", None, n) for n in a.lanes),
+    ]
     sims = []
     with tempfile.TemporaryDirectory() as d:
-        for k, (_, extra) in enumerate(variants):
+        for k, (_, extra, lanes) in enumerate(variants):
             cache = Path(d) / str(k)
             (cache / "closed_form").mkdir(parents=True)
             for f in [*source.glob("*.py"), *source.glob("*.c")]:  # the derived forms, none of the libraries
                 shutil.copy(f, cache / "closed_form" / f.name)
-            sims.append(pair(a.system, a.mode, x0, cache, extra))
+            sims.append(pair(a.system, a.mode, x0, cache, extra, lanes))
         one_t, big_t, states = [np.inf] * len(sims), [np.inf] * len(sims), [None] * len(sims)
         for r in range(a.rounds):
             for i in range(len(sims)) if r % 2 == 0 else reversed(range(len(sims))):
@@ -94,7 +103,7 @@ def main():
     print(f"{a.system} {a.mode}, {a.rounds} rounds; load {os.getloadavg()[0]:.1f}")
     print("| build | batch 1: us per step | / tuned | batch: us per rollout-step | / tuned | same bits |")
     print("|---|---|---|---|---|---|")
-    for i, (label, _) in enumerate(variants):
+    for i, (label, *_) in enumerate(variants):
         same = "yes" if np.array_equal(states[i], states[0]) else "no"
         print(f"| {label} | {one_t[i] / n1 * 1e6:.4f} | {one_t[i] / one_t[0]:.3f} | {big_t[i] / nb * 1e6:.4f} | "
               f"{big_t[i] / big_t[0]:.3f} | {same} |")  # fmt: skip

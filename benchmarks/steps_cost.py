@@ -12,7 +12,8 @@ single-rollout path where :func:`jaxmm.fastpath.c.time_lanes_pay` says it pays) 
 it 32 times for 64 intervals of 10 steps at dt = 1e-3 (20 480 RK4 steps from the paper start, the state carried
 from call to call), best of 7, compiled with the flags of the product's library of that loop
 (``jaxmm.fastpath.c._FLAGS``, ``-shared -fPIC`` dropped, plus those :func:`jaxmm.fastpath.c.build_tuned` chose
-here for that path: the product's library for a single rollout and its library for a batch may differ). Two programs:
+here for that path, at the lane width (BLK) it chose: the product's library for a single rollout and its library
+for a batch may differ). Two programs:
 ``one``, one rollout in every lane (a batch of 1 as the handler pads it), and ``block``, BLK rollouts that differ
 in the last digits (the standard path, as in a large batch). Reported: us per RK4 step of the whole block.
 
@@ -101,15 +102,16 @@ def build(configs, directory, variants=()):
         info = jax.eval_shape(lambda *a, cf=cf: cf(*a), x0, g, p, t)[1]
         upd = fields.summary_update_form(int(x0.size), info, (summ.SummaryConfig(), 1e-6, 0.0), settings)
         lanes = c.time_lanes_pay(cf.c_source, cf.name)
-        # the flags the product's libraries of this loop took here, for one rollout and for a batch (chosen by timing
-        # per path; older trees: one library for both, or no flags at all)
-        extra, where = {}, (settings.closed_form_dir, settings.cc, (1, fields.STEPS_ROWS))
+        # the flags and lane width the product's libraries of this loop took here, for one rollout and for a batch
+        # (chosen by timing per path; older trees: one library for both, or no flags at all, at 4 lanes)
+        extra, lanes_of, where = {}, {}, (settings.closed_form_dir, settings.cc, (1, fields.STEPS_ROWS))
         for kind in ("one", "block"):
             try:
                 product, _ = ffi.build_with_steps(cf, upd, *where, single=kind == "one", inputs=vals)
             except TypeError:
                 product, _ = ffi.build_with_steps(cf, upd, *where)
             extra[kind] = list(getattr(product, "flags", ()))
+            lanes_of[kind] = getattr(product, "lanes", c.BLK)
         kernel = c.steps_source("K", cf.name, upd.name, cf.in_shapes, cf.out_shapes, upd.in_shapes, upd.out_shapes,
                                 64, time_lanes=lanes)  # fmt: skip
         src = cf.c_source + upd.c_source + kernel
@@ -121,12 +123,12 @@ def build(configs, directory, variants=()):
             )  # fmt: skip
             base = os.path.join(directory, f"{system_name}_{mode}_{kind}")
             with open(base + ".c", "w") as f:
-                f.write(c.PRELUDE_HEADER + src + main)
+                f.write(c.prelude_header(lanes_of[kind]) + src + main)
             builds = []
             for k, variant in enumerate(("", *variants)):
                 exe = f"{base}_{k}"
-                cmd = [*cc.split(), *flags, *extra[kind], *variant.split(), f"-I{jax.ffi.include_dir()}", base + ".c",
-                       "-o", exe, "-lm"]  # fmt: skip
+                cmd = [*cc.split(), *flags, *c.vector_flags(lanes_of[kind]), *extra[kind], *variant.split(),
+                       f"-I{jax.ffi.include_dir()}", base + ".c", "-o", exe, "-lm"]  # fmt: skip
                 builds.append(subprocess.Popen(cmd))  # the variants compile in parallel
                 exes["this" if not k else f"+{variant}"][f"{system_name} {mode} {kind}"] = exe
             if any(b.wait() for b in builds):

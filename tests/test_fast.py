@@ -434,11 +434,20 @@ def test_lane_width_is_chosen_by_timing_where_the_cpu_offers_several(tmp_path, m
 
 
 def test_a_flag_set_is_kept_only_when_clearly_faster():
-    """pick_flags: the fastest candidate, unless it beats _FLAGS alone (candidate 0) by less than FLAGS_MARGIN."""
+    """pick_build: the fastest candidate's lane width, with its flags unless they beat that width's _FLAGS alone by
+    less than FLAGS_MARGIN; a path whose calls advance one rollout per lane compared per rollout."""
     m = C.FLAGS_MARGIN
-    assert C.pick_flags([1.0, 0.5 * (1.0 + m)]) == 0  # faster, inside the margin: noise must not flip a memo
-    assert C.pick_flags([1.0, 0.99 * m]) == 1
-    assert C.pick_flags([1.0, 1.3]) == 0 and C.pick_flags([1.0, 0.95 * m, 0.9 * m]) == 2
+    one = [(4, ()), (4, ("-fa",))]
+    assert C.pick_build([1.0, 0.5 * (1.0 + m)], one) == 0  # faster, inside the margin: noise must not flip a memo
+    assert C.pick_build([1.0, 0.99 * m], one) == 1
+    assert C.pick_build([1.0, 1.3], one) == 0
+    assert C.pick_build([1.0, 0.95 * m, 0.9 * m], [*one, (4, ("-fb",))]) == 2
+    two = [*one, (8, ()), (8, ("-fa",))]
+    # an 8-lane call taking 1.5x a 4-lane one: slower for one rollout, faster per rollout of a batch; its flags
+    # kept only past the margin against the 8-lane plain build, not against the 4-lane one
+    t = [1.0, 1.0, 1.5, 1.5 * (1.0 + m) / 2]
+    assert C.pick_build(t, two) == 0 and C.pick_build(t, two, per_rollout=True) == 2
+    assert C.pick_build([1.0, 1.0, 1.5, 1.5 * 0.99 * m], two, per_rollout=True) == 3
 
 
 @needs_c
@@ -454,8 +463,10 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     (entry,) = memo.values()
     assert tuple(entry["extra"]["chain"]) == kern.flags and kern.flags in C.FLAG_CANDIDATES
     assert len(entry["us"]["chain"]) == len(C.FLAG_CANDIDATES) and min(entry["us"]["chain"]) > 0
-    assert kern.flags == C.FLAG_CANDIDATES[C.pick_flags(entry["us"]["chain"])]
-    monkeypatch.setattr(C, "pick_flags", lambda *a, **k: pytest.fail("timed again"))
+    candidates = [(w, tuple(e)) for w, e in entry["candidates"]]  # one width: the chain does not judge widths
+    assert {w for w, _ in candidates} == {kern.lanes} == {entry["lanes"]["chain"]}
+    assert (kern.lanes, kern.flags) == candidates[C.pick_build(entry["us"]["chain"], candidates)]
+    monkeypatch.setattr(C, "pick_build", lambda *a, **k: pytest.fail("timed again"))
     assert build_kernels(form, tmp_path).flags == kern.flags
     monkeypatch.undo()
     monkeypatch.setattr(C, "FLAG_CANDIDATES", ((), ("-fno-such-option-jaxmm",)))
@@ -463,7 +474,7 @@ def test_compiler_flags_are_chosen_by_timing_and_remembered(tmp_path, monkeypatc
     assert build_kernels(form, other).flags == () and not (other / "flags.json").exists()
     monkeypatch.setattr(C, "FLAG_CANDIDATES", ((), ("-fschedule-insns",)))
     monkeypatch.setattr(C, "is_gcc", lambda cc: False)  # another compiler: the plain flags, nothing timed
-    monkeypatch.setattr(C, "pick_flags", lambda *a, **k: pytest.fail("timed for a compiler not GCC"))
+    monkeypatch.setattr(C, "pick_build", lambda *a, **k: pytest.fail("timed for a compiler not GCC"))
     assert build_kernels(form, tmp_path / "not_gcc").flags == ()
     monkeypatch.undo()
     version = subprocess.run([*C.compiler(SETTINGS.cc).split(), "--version"], capture_output=True, text=True).stdout
@@ -486,34 +497,64 @@ def _sim_in(cache, **kw):
 @needs_c
 def test_a_multi_step_library_is_tuned_per_path(tmp_path, monkeypatch):
     """A closed loop's library with its multi-step kernels is timed as a single rollout runs it and as a batch does
-    (c.steps_bench's two entries, on the rollout's inputs): each path keeps its own candidate, remembered in
-    flags.json with the times; a later build reads it (no timing). Made to pick differently, a single rollout and a
-    batch load different builds of the same source, and the one rollout still equals its row of the batch bit for
-    bit (the candidates change no result bit)."""
+    (c.steps_bench's two entries, on the rollout's inputs) at each lane width the CPU offers: each path keeps its
+    own candidate, remembered in flags.json with the times; a later build reads it (no timing). Made to pick
+    differently (other flags and another width: 4 and 8 lanes offered), a single rollout and a batch load
+    different builds of the same source where those compute the same bits, and the one rollout still equals its
+    row of the batch bit for bit; a build whose bits differ (made to, here) is not picked for one rollout."""
     if not C.is_gcc(SETTINGS.cc):
         pytest.skip("the candidates are GCC's flags (another compiler builds the plain ones only)")
     x0 = np.asarray(jaxmm.NHH.paper_state()) + np.random.default_rng(3).normal(0.0, 0.05, (3, jaxmm.NHH.n_x))
     _sim_in(tmp_path / "timed").run(x0=x0[0])
     memo = json.loads((tmp_path / "timed" / "closed_form" / "flags.json").read_text())
     (entry,) = [v for k, v in memo.items() if "summary_update" in k]
-    assert set(entry["extra"]) == set(entry["us"]) == set(C.STEPS_BENCH_PATHS)
+    assert set(entry["extra"]) == set(entry["lanes"]) == set(entry["us"]) == set(C.STEPS_BENCH_PATHS)
+    candidates = [(w, tuple(e)) for w, e in entry["candidates"]]
+    assert candidates == [(w, e) for w in C.lane_widths() for e in C.FLAG_CANDIDATES]
+    alike = [i for i, same in enumerate(entry["same_bits"]) if same]
     for path, times in entry["us"].items():
-        assert len(times) == len(C.FLAG_CANDIDATES) and min(times) > 0
-        assert tuple(entry["extra"][path]) == C.FLAG_CANDIDATES[C.pick_flags(times)]
+        assert len(times) == len(candidates) and min(times) > 0
+        among = None if path in C.PER_ROLLOUT_PATHS else alike
+        pick = candidates[C.pick_build(times, candidates, path in C.PER_ROLLOUT_PATHS, among)]
+        assert (entry["lanes"][path], tuple(entry["extra"][path])) == pick
 
-    times = {"one": [1.0, 0.5], "block": [1.0, 2.0]}  # the scheduled build for one rollout, the plain one for a batch
-    monkeypatch.setattr(C, "_time_paths", lambda libs, paths, inputs: {p: times[p] for p in paths})
-    sim = _sim_in(tmp_path / "split")
-    one, batch = sim.run(x0=x0[1]), sim.run(x0=x0)
-    targets = [sim.field(*sim.prepare(x0=x)[:2]).steps.kernels[1].target for x in (x0[1], x0)]
-    assert targets[0] != targets[1]  # two libraries
-    (entry,) = [v for k, v in json.loads((tmp_path / "split" / "closed_form" / "flags.json").read_text()).items()
-                if "summary_update" in k]  # fmt: skip
-    assert entry["extra"] == {"one": list(C.FLAG_CANDIDATES[1]), "block": []}
-    np.testing.assert_array_equal(one.state, batch.state[1])
-    np.testing.assert_array_equal(one.tau, batch.tau[1])
-    for key, v in one.summary.items():
-        np.testing.assert_array_equal(v, np.asarray(batch.summary[key])[1], err_msg=key)
+    # One rollout: the scheduled build at 4 lanes, if it computes the 8-lane builds' bits (AVX-512; not where GCC
+    # lowers 8 lanes to pairs of AVX2 registers); a batch: equal times per call, so 8 lanes per rollout, plain.
+    monkeypatch.setattr(C, "lane_widths", lambda flags=None: (4, 8))
+    monkeypatch.setattr(C, "_time_paths", lambda libs, paths, inputs: {
+        p: [0.5 if p == "one" and i == 1 else 1.0 for i in range(len(libs))] for p in paths})  # fmt: skip
+
+    def split(name, **patch):
+        for k, v in patch.items():
+            monkeypatch.setattr(C, k, v)
+        sim = _sim_in(tmp_path / name)
+        for lib in (tmp_path / "timed" / "closed_form").glob("*.so"):  # builds already made (not the memo): faster
+            shutil.copy(lib, tmp_path / name / "closed_form" / lib.name)
+        one, batch = sim.run(x0=x0[1]), sim.run(x0=x0)
+        np.testing.assert_array_equal(one.state, batch.state[1])
+        np.testing.assert_array_equal(one.tau, batch.tau[1])
+        for key, v in one.summary.items():
+            np.testing.assert_array_equal(v, np.asarray(batch.summary[key])[1], err_msg=key)
+        (entry,) = [v for k, v in json.loads((tmp_path / name / "closed_form" / "flags.json").read_text()).items()
+                    if "summary_update" in k]  # fmt: skip
+        kernels = [sim.field(*sim.prepare(x0=x)[:2]).steps.kernels[1] for x in (x0[1], x0)]
+        return one, entry, kernels[0].target != kernels[1].target
+
+    n_f = len(C.FLAG_CANDIDATES)
+    one, entry, two_libraries = split("split")
+    assert entry["same_bits"][n_f:] == [True] * n_f  # the batch's pick is 8 lanes: its bits rule
+    if entry["same_bits"][1]:
+        assert entry["extra"] == {"one": list(C.FLAG_CANDIDATES[1]), "block": []} and two_libraries
+        assert entry["lanes"] == {"one": 4, "block": 8}
+    else:
+        assert entry["extra"] == {"one": [], "block": []} and entry["lanes"] == {"one": 8, "block": 8}
+    # Made to disagree, the 4-lane builds are passed over for one rollout: the batch's library runs it
+    real = C._bits
+    unlike = lambda libs, paths, inputs: {p: [h + (i < n_f) for i, h in enumerate(b)]  # noqa: E731
+                                          for p, b in real(libs, paths, inputs).items()}  # fmt: skip
+    _, entry, two_libraries = split("unlike", _bits=unlike)
+    assert entry["same_bits"] == [False] * n_f + [True] * n_f and not two_libraries
+    assert entry["extra"] == {"one": [], "block": []} and entry["lanes"] == {"one": 8, "block": 8}
     monkeypatch.setattr(C, "_time_paths", lambda *a: pytest.fail("timed again"))
     again = _sim_in(tmp_path / "split").run(x0=x0[1])  # a new Simulator: its fields built anew, from the memo
     np.testing.assert_array_equal(again.state, one.state)
@@ -560,12 +601,12 @@ def test_the_flag_candidates_compute_the_same_bits(tmp_path):
     S_ = jaxmm.NHH
     g, p, task = S_.paper_gains(), S_.Params(), S_.paper_task()
     form = _form(S_, "kinematic", (S_.paper_state(), (g, p, p, task)))
-    libs = C._build_all(form.c_source, "flags_bits", tmp_path, SETTINGS.cc, C.BLK, C.FLAG_CANDIDATES)
+    libs = C._build_all(form.c_source, "flags_bits", tmp_path, SETTINGS.cc, [(C.BLK, e) for e in C.FLAG_CANDIDATES])
     assert len(set(libs)) == len(C.FLAG_CANDIDATES) >= 2
     xs = _random_inputs(S_, 64, seed=11)
     outs = []
     for lib in libs:
-        kern = codegen.ffi._registered(form, lib, ())
+        kern = codegen.ffi._registered(form, lib, (), C.BLK)
         step = jax.jit(jax.vmap(lambda y, kern=kern: kern.step(1e-2, y, g, p, task, reference=None)))
         outs.append([np.asarray(v) for v in jax.tree_util.tree_leaves(step(xs))])
     for got in outs[1:]:

@@ -49,10 +49,10 @@ with ``-O2 -march=native -fno-math-errno -fno-trapping-math
 -fassociative-math -fno-signed-zeros`` (see ``_FLAGS``: reassociation is
 measured and harmless) and no ``-ffinite-math-only``: NaN and infinity keep
 their IEEE meaning (the diagnostics rely on them). The vector width (BLK) is
-chosen for the CPU at run time (:func:`lane_widths`, :func:`choose_lanes`), and so are
-extra scheduling flags per closed loop and path, a single rollout or a batch
-(:func:`build_tuned`: the multi-step kernel itself timed on a rollout's inputs, a flag
-kept only where it pays; none changes a result bit). Shared
+chosen for the CPU at run time (:func:`lane_widths`), with extra scheduling flags, per
+closed loop and path, a single rollout or a batch (:func:`build_tuned`: the multi-step
+kernel itself timed on a rollout's inputs, a flag kept only where it pays; none
+changes a result bit; :func:`choose_lanes` for libraries without one). Shared
 libraries are cached next to the generated Python
 (``Settings.closed_form_dir``), keyed by the source, the compiler command
 and the CPU, so a different machine never loads a library built for another
@@ -291,12 +291,13 @@ def build(kernels: str, name: str, directory: Path, cc: str | None = None, blk: 
     """Compile the prelude for ``blk`` lanes + ``kernels`` (of :mod:`jaxmm.fastpath.c_print`) into a shared library in
     ``directory`` with the compiler :func:`compiler` finds for ``cc`` (``_FLAGS`` and ``extra``), cached by the
     source, the compiler command and the CPU."""
-    return _build_all(kernels, name, directory, cc, blk, [extra])[0]
+    return _build_all(kernels, name, directory, cc, [(blk, extra)])[0]
 
 
-def _build_all(kernels: str, name: str, directory: Path, cc, blk: int, extras) -> list[Path]:
-    """:func:`build` for each flag set of ``extras``, the missing libraries compiled at once (in parallel)."""
-    targets = [_target(kernels, name, directory, cc, blk, tuple(e)) for e in extras]
+def _build_all(kernels: str, name: str, directory: Path, cc, variants) -> list[Path]:
+    """:func:`build` for each (lanes, extra flags) of ``variants``, the missing libraries compiled at once (in
+    parallel)."""
+    targets = [_target(kernels, name, directory, cc, blk, tuple(e)) for blk, e in variants]
     with _LOCK:
         missing = list({out: (cmd, text, out) for cmd, text, out in targets if not out.exists()}.values())
         if missing:
@@ -345,7 +346,25 @@ double jm_bench_chain(int64_t iters) {
     ${block}(in, out);
     for (int i = 0; i < ${n_x}; i++) in[i] = in[i] + 1e-300 * out[i];
   }
+  jm_bench_hash = jm_lane0_hash(out, ${n_out});
   return out[0][0];
+}
+"""
+
+
+# What every timing entry leaves behind: a hash of its last call's outputs in lane 0 (a rollout the same at every
+# width), read by _bits: do two candidate builds compute the same bits?
+_HASH = r"""
+uint64_t jm_bench_hash = 0;
+static uint64_t jm_lane0_hash(const vd* out, int n) { /* FNV-1a of lane 0's bytes */
+  uint64_t h = 1469598103934665603ULL;
+  for (int i = 0; i < n; i++) {
+    unsigned char b[sizeof(double)];
+    const double v = out[i][0];
+    memcpy(b, &v, sizeof(b));
+    for (size_t k = 0; k < sizeof(b); k++) h = (h ^ b[k]) * 1099511628211ULL;
+  }
+  return h;
 }
 """
 
@@ -353,7 +372,7 @@ double jm_bench_chain(int64_t iters) {
 def chain_bench(step_block: str, n_in: int, n_out: int, n_x: int) -> str:
     """The timing entry ``jm_bench_chain`` of :data:`_CHAIN` on the fused step block ``step_block`` (``n_in``
     inputs, dt last; ``n_out`` outputs; the state the first ``n_x`` of both)."""
-    return string.Template(_CHAIN).substitute(n_in=n_in, n_out=n_out, n_x=n_x, block=step_block)
+    return _HASH + string.Template(_CHAIN).substitute(n_in=n_in, n_out=n_out, n_x=n_x, block=step_block)
 
 
 # The timing entries of a library with a multi-step kernel: the kernel itself (kernels/steps.c.in), one block, as a
@@ -387,20 +406,24 @@ static double jm_bench_run(int64_t iters, double distinct) {
 #if defined(__x86_64__) || defined(__i386__)
   __builtin_ia32_ldmxcsr(csr);
 #endif
+  jm_bench_hash = jm_lane0_hash(out, NOUT);
   return out[0][0];
 }
 double jm_bench_one(int64_t iters) { return jm_bench_run(iters, 0.0); }
 double jm_bench_block(int64_t iters) { return jm_bench_run(iters, 1.0); }
 """
 STEPS_BENCH_PATHS = ("one", "block")  # the paths a multi-step library is tuned for (batch 1, a batch)
+# The timing entries that advance BLK distinct rollouts per call: across lane widths their times compare per rollout
+# (the others carry one rollout, or one chain, whatever the width).
+PER_ROLLOUT_PATHS = ("block",)
 
 
 def steps_bench(kernel: str, n_x: int, n_args: int, n_acc: int, n_tau: int, m_rows: int) -> str:
     """The timing entries ``jm_bench_one`` and ``jm_bench_block`` (:data:`_STEPS_BENCH`) of the multi-step kernel
     ``kernel`` (:func:`steps_source`: ``n_x`` state, ``n_args`` other closed-loop scalars, ``n_acc`` accumulator
     scalars, ``n_tau`` torques, ``m_rows`` save intervals per call) and the array ``jm_bench_inputs`` they read."""
-    return string.Template(_STEPS_BENCH).substitute(kernel=kernel, n_x=n_x, n_args=n_args, n_acc=n_acc, n_tau=n_tau,
-                                                    m_rows=m_rows)  # fmt: skip
+    return _HASH + string.Template(_STEPS_BENCH).substitute(kernel=kernel, n_x=n_x, n_args=n_args, n_acc=n_acc,
+                                                            n_tau=n_tau, m_rows=m_rows)  # fmt: skip
 
 
 _IS_GCC: dict = {}
@@ -429,12 +452,19 @@ def _bench(lib: Path, symbol: str):
     return fn
 
 
-def pick_flags(times) -> int:
-    """Which of FLAG_CANDIDATES to keep, from their times on one path (seconds, candidate 0 = _FLAGS alone): the
-    fastest, if it takes at most FLAGS_MARGIN of candidate 0's time (host noise must not flip a choice that is
-    remembered), else 0."""
-    best = min(range(len(times)), key=lambda i: times[i])
-    return best if times[best] <= FLAGS_MARGIN * times[0] else 0
+def pick_build(times, candidates, per_rollout: bool = False, among=None) -> int:
+    """Which of ``candidates`` ((lanes, extra flags) pairs, each width's _FLAGS alone among them; only those of
+    the indices ``among`` if given) to keep, from their times on one path (seconds per call; ``per_rollout``: a
+    call advances one rollout per lane, so the time is divided by the lanes): the fastest candidate's width, and
+    its flags if it takes at most FLAGS_MARGIN of that width's plain build's time (host noise must not flip a flag
+    that is remembered), else the plain build. The width itself is kept without a margin: the widths a CPU offers
+    are its natural ones, and a near tie costs little either way."""
+    if len(times) != len(candidates):
+        raise ValueError(f"{len(times)} times for {len(candidates)} candidates")
+    cost = {i: times[i] / (candidates[i][0] if per_rollout else 1) for i in (among or range(len(candidates)))}
+    best = min(cost, key=cost.get)
+    plain = candidates.index((candidates[best][0], ()))
+    return best if plain not in cost or cost[best] <= FLAGS_MARGIN * cost[plain] else plain
 
 
 def _read_memo(path: Path) -> dict:
@@ -463,6 +493,31 @@ def _write_memo(path: Path, key: str, value):
         pass
 
 
+def _entries(libs, path: str, inputs) -> list:
+    """The timing entry of ``path`` in each of ``libs``, ``inputs`` (if any) written to its ``jm_bench_inputs``
+    first, each called once (the code's pages in)."""
+    fns = []
+    for lib in libs:
+        if inputs is not None:
+            (ctypes.c_double * len(inputs)).in_dll(ctypes.CDLL(str(lib)), "jm_bench_inputs")[:] = list(inputs)
+        fn = _bench(lib, f"jm_bench_{path}")
+        fn(1)
+        fns.append(fn)
+    return fns
+
+
+def _bits(libs, paths, inputs) -> dict:
+    """{path: [the hash of lane 0's outputs after 3 iterations of ``jm_bench_{path}``, for each of ``libs``]}: equal
+    where two builds compute the same bits there."""
+    out = {}
+    for path in paths:
+        out[path] = []
+        for lib, fn in zip(libs, _entries(libs, path, inputs), strict=True):
+            fn(3)
+            out[path].append(ctypes.c_uint64.in_dll(ctypes.CDLL(str(lib)), "jm_bench_hash").value)
+    return out
+
+
 def _time_paths(libs, paths, inputs) -> dict:
     """{path: [seconds per iteration of ``jm_bench_{path}`` in each of ``libs``]}: in turns, minima, about 3 ms a
     sample and 10 rounds per path (so about 30 ms per candidate and path), ``inputs`` (if any) written to each
@@ -471,13 +526,7 @@ def _time_paths(libs, paths, inputs) -> dict:
 
     times = {}
     for path in paths:
-        fns = []
-        for lib in libs:
-            if inputs is not None:
-                (ctypes.c_double * len(inputs)).in_dll(ctypes.CDLL(str(lib)), "jm_bench_inputs")[:] = list(inputs)
-            fn = _bench(lib, f"jm_bench_{path}")
-            fn(1)  # the code's pages in
-            fns.append(fn)
+        fns = _entries(libs, path, inputs)
         iters = 1
         while True:  # as many iterations as take ~3 ms (a chain step: microseconds; a kernel call: 0.1 ms)
             t0 = time.perf_counter()
@@ -500,43 +549,69 @@ def _time_paths(libs, paths, inputs) -> dict:
     return times
 
 
-TUNE_VERSION = 2  # part of flags.json's keys: bump when what is timed changes (1: the chain alone, one pick)
+# Part of flags.json's keys: bump when what is timed changes (1: the chain alone, one pick; 2: a pick of flags per
+# path at one width)
+TUNE_VERSION = 3
 
 
-def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, blk: int, bench: str, paths=("chain",),
+def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, widths, bench: str, paths=("chain",),
                 inputs=None) -> dict:  # fmt: skip
     """:func:`build` of ``kernels`` + ``bench`` (C exporting a timing entry ``double jm_bench_{path}(int64_t
     iters)`` for each of ``paths``, and, where ``inputs`` is given, the array ``double jm_bench_inputs[]`` they
     read, filled from ``inputs`` before timing: :func:`chain_bench`, :func:`steps_bench`) with, for each path, the
-    flags of FLAG_CANDIDATES that run its entry fastest here (:func:`pick_flags`): every candidate compiled at once
-    (the cores are otherwise idle during a build), each path timed about 30 ms per candidate, the choices
-    remembered in ``directory/flags.json`` per CPU, compiler and source (with the times, us per iteration, for
-    whoever wonders why; the inputs are not part of the key: the first build's decide). Returns {path: (library,
-    extra flags)}; the libraries of different picks compute the same bits."""
+    lane width of ``widths`` (rollouts per vector) and the flags of FLAG_CANDIDATES that run its entry fastest here
+    (:func:`pick_build`; PER_ROLLOUT_PATHS compared per rollout): every candidate compiled at once (the cores are
+    otherwise idle during a build), each path timed about 30 ms per candidate, the choices remembered in
+    ``directory/flags.json`` per CPU, compiler and source (with the times, us per iteration, for whoever wonders
+    why; the inputs are not part of the key: the first build's decide). Returns {path: (library, extra flags,
+    lanes)}; the paths' libraries compute the same bits (checked on the timing entries' outputs, :func:`_bits`: a
+    path's pick is made among the builds that agree with the batch path's).
+
+    Why the width is a path's choice (AMD EPYC with AVX-512, gcc 12, ``benchmarks/flags_ab.py --lanes``,
+    BENCHMARKS.md session 13): the (nh,nh) dynamic loop's batch ran 0.108 us per rollout-step at 8 lanes and 0.188
+    at 4, its single rollout 1.51 us per step at 8 and 1.32 at 4 (three of a step's four right-hand sides carry
+    the one rollout in every lane, whatever the width)."""
+    widths = tuple(widths)
     source = kernels + bench
     key = (f"v{TUNE_VERSION}:{_cpu_tag()}:{compiler(cc)}:{name}:{hashlib.sha256(source.encode()).hexdigest()[:16]}:"
-           f"{blk}")  # fmt: skip
+           f"{','.join(map(str, widths))}")  # fmt: skip
     memo = directory / "flags.json"
     entry = _read_memo(memo).get(key)
-    picks = entry.get("extra") if isinstance(entry, dict) else None
-    if isinstance(picks, dict) and all(tuple(picks.get(p, ["?"])) in FLAG_CANDIDATES for p in paths):
-        libs = _build_all(source, name, directory, cc, blk, [picks[p] for p in paths])  # remembered
-        return {p: (lib, tuple(picks[p])) for p, lib in zip(paths, libs, strict=True)}
-    libs = None
-    if is_gcc(cc):
-        try:
-            libs = _build_all(source, name, directory, cc, blk, FLAG_CANDIDATES)
-        except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
-            pass
-    if libs is None:  # another compiler, or one that rejects the flags
-        lib = build(source, name, directory, cc, blk)
-        return {p: (lib, ()) for p in paths}
-    times = _time_paths(libs, paths, inputs)
-    best = {p: pick_flags(times[p]) for p in paths}
-    _write_memo(memo, key, {"extra": {p: list(FLAG_CANDIDATES[best[p]]) for p in paths},
+    entry = entry if isinstance(entry, dict) else {}
+    picks, lanes = entry.get("extra"), entry.get("lanes")
+    if (
+        isinstance(picks, dict)
+        and isinstance(lanes, dict)
+        and all(tuple(picks.get(p, ["?"])) in FLAG_CANDIDATES and lanes.get(p) in widths for p in paths)
+    ):
+        chosen = [(lanes[p], tuple(picks[p])) for p in paths]  # remembered  # fmt: skip
+        return {p: (lib, e, w) for p, lib, (w, e) in zip(paths, _build_all(source, name, directory, cc, chosen),
+                                                         chosen, strict=True)}  # fmt: skip
+    candidates = [(w, e) for w in widths for e in FLAG_CANDIDATES]
+    if not is_gcc(cc):  # another compiler: _FLAGS alone (GCC's flags)
+        candidates = [(w, ()) for w in widths]
+    try:
+        libs = _build_all(source, name, directory, cc, candidates)
+    except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
+        candidates = [(w, ()) for w in widths]
+        libs = _build_all(source, name, directory, cc, candidates)
+    if len(candidates) == 1:
+        return {p: (libs[0], (), widths[0]) for p in paths}
+    times, bits = _time_paths(libs, paths, inputs), _bits(libs, paths, inputs)
+    # The paths must agree bit for bit (a rollout alone gives its row of a batch), which another width need not:
+    # where GCC lowers a width to pairs of registers (AVX2 at 8 lanes) it contracts fewer multiply-adds. So the
+    # batch's path picks first, from all, and the others from the builds that compute its bits on every path.
+    ref = next((p for p in paths if p in PER_ROLLOUT_PATHS), paths[0])
+    best = {ref: pick_build(times[ref], candidates, ref in PER_ROLLOUT_PATHS)}
+    alike = [i for i in range(len(libs)) if all(bits[p][i] == bits[p][best[ref]] for p in paths)]
+    for p in paths:
+        best.setdefault(p, pick_build(times[p], candidates, p in PER_ROLLOUT_PATHS, alike))
+    _write_memo(memo, key, {"lanes": {p: candidates[best[p]][0] for p in paths},
+                            "extra": {p: list(candidates[best[p]][1]) for p in paths},
                             "us": {p: [t * 1e6 for t in times[p]] for p in paths},
-                            "candidates": [list(e) for e in FLAG_CANDIDATES]})  # fmt: skip
-    return {p: (libs[best[p]], FLAG_CANDIDATES[best[p]]) for p in paths}
+                            "candidates": [[w, list(e)] for w, e in candidates],
+                            "same_bits": [i in alike for i in range(len(libs))]})  # fmt: skip
+    return {p: (libs[best[p]], candidates[best[p]][1], candidates[best[p]][0]) for p in paths}
 
 
 _BENCH = r"""

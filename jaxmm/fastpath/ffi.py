@@ -29,11 +29,13 @@ _VMAP_METHOD = "expand_dims"
 class Kernels:
     """The FFI targets of one closed form: ``targets`` maps "all", "first" (and "step" when
     ``form.has_step``) to registered target names; ``flags``: the compiler flags its library took beyond
-    ``jaxmm.fastpath.c._FLAGS`` (:func:`jaxmm.fastpath.c.build_tuned`)."""
+    ``jaxmm.fastpath.c._FLAGS`` and ``lanes`` its rollouts per vector (BLK) (:func:`jaxmm.fastpath.c.build_tuned`).
+    """
 
     form: ClosedForm
     targets: dict
     flags: tuple = ()
+    lanes: int = c.BLK
 
     def __call__(self, *args):
         """Every output of the closed form (its output pytree), evaluated by the C kernel. Arguments are
@@ -108,24 +110,28 @@ def lanes_for(form: ClosedForm, directory: Path, cc: str | None = None) -> int:
 
 def _build(form: ClosedForm, source: str, name: str, directory: Path, cc: str | None, bench: str | None = None,
            paths=("chain",), inputs=None) -> dict:  # fmt: skip
-    """{path: (library, extra flags)} of ``source`` (``form``'s kernels and any built on them) at ``form``'s lane
-    width, with the compiler flags that run each path's timing entry fastest here
-    (:func:`jaxmm.fastpath.c.build_tuned`; ``bench``: its entries, by default the chain of ``form``'s fused RK4
-    step, where it has one; else no tuning)."""
-    blk = lanes_for(form, directory, cc)
+    """{path: (library, extra flags, lanes)} of ``source`` (``form``'s kernels and any built on them), with the
+    compiler flags, and for a ``bench`` of its own (a multi-step kernel's entries) the lane width, that run each
+    path's timing entry fastest here (:func:`jaxmm.fastpath.c.build_tuned`). Without one: at ``form``'s lane width
+    (:func:`lanes_for`), the flags timed on the chain of ``form``'s fused RK4 step where it has one (a chain of one
+    block measures latency, not a batch's throughput: no judge of widths), else no tuning."""
     if bench is None:
+        blk = lanes_for(form, directory, cc)
         if not form.has_step:
             lib = c.build(source, name, directory, cc, blk)
-            return {p: (lib, ()) for p in paths}
+            return {p: (lib, (), blk) for p in paths}
         n_in, n_out = _n_scalars(form)
         bench = c.chain_bench(f"{form.name}_step_block", n_in + 1, n_out, c._size(form.out_shapes[0]))
-    return c.build_tuned(source, name, directory, cc, blk, bench, paths, inputs)
+        return c.build_tuned(source, name, directory, cc, (blk,), bench, paths, inputs)
+    return c.build_tuned(source, name, directory, cc, c.lane_widths(), bench, paths, inputs)
 
 
-def _registered(form: ClosedForm, lib: Path, flags: tuple) -> Kernels:
-    """``form``'s Kernels from its block functions' FFI handlers in ``lib`` (built with the extra ``flags``)."""
+def _registered(form: ClosedForm, lib: Path, flags: tuple, lanes: int) -> Kernels:
+    """``form``'s Kernels from its block functions' FFI handlers in ``lib`` (built with the extra ``flags`` at
+    ``lanes`` rollouts per vector)."""
     kinds = ("all", "first", "step") if form.has_step else ("all", "first")
-    return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds}, flags=flags)
+    return Kernels(form=form, targets={v: c.register(lib, f"{form.name}_{v}_ffi") for v in kinds}, flags=flags,
+                   lanes=lanes)  # fmt: skip
 
 
 def build_kernels(form: ClosedForm, directory: Path, cc: str | None = None) -> Kernels:
@@ -242,7 +248,8 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
 
     The library is tuned for two paths (:func:`jaxmm.fastpath.c.build_tuned` on the first kernel of ``rows``,
     :func:`jaxmm.fastpath.c.steps_bench`): a single rollout (``single``: the runs of a batch of 1) and a batch;
-    each gets the flags that run it fastest here, maybe two builds of the same source (the same bits either way).
+    each gets the lane width and flags that run it fastest here, maybe two builds of the same source (the same bits
+    either way).
     ``inputs``: one rollout's closed-loop inputs (x, then the rhs form's other arguments, flattened, float64) to
     time on; default 0.3 + 0.01 i."""
     if not (rhs.has_c and upd.has_c):
@@ -262,8 +269,8 @@ def build_with_steps(rhs: ClosedForm, upd: ClosedForm, directory: Path, cc: str 
     if inputs.size != n_in:
         raise ValueError(f"{rhs.name}: {inputs.size} inputs to time on, its kernels take {n_in}")
     picks = _build(rhs, source, f"{rhs.name}__{upd.name}", directory, cc, bench, c.STEPS_BENCH_PATHS, inputs)
-    lib, flags = picks["one" if single else "block"]
-    kern = _registered(rhs, lib, flags)
+    lib, flags, blk = picks["one" if single else "block"]
+    kern = _registered(rhs, lib, flags, blk)
     steps = {m: StepsKernel(rhs=rhs, upd=upd, target=c.register(lib, f"{name}_ffi"), m_rows=m, name=name,
                             time_lanes=lanes)
              for m, name in names.items()}  # fmt: skip
