@@ -568,7 +568,7 @@ def _eval_instructions(asm: str, name: str) -> list[str]:
 
 @needs_c
 def test_eight_lane_kernels_compile_to_512_bit_vectors_for_avx512(tmp_path):
-    """No AVX-512 CPU here, so compiled, not run: the (nh,h) kinematic loop's kernels at 8 lanes, with the command
+    """Whatever CPU runs the suite, compiled, not run: the (nh,h) kinematic loop's kernels at 8 lanes, with the command
     c.build uses but for ``-march=skylake-avx512`` (an AVX-512 CPU whose tuning prefers 256-bit vectors) in place of
     native, compile (nothing in the prelude is AVX2-only), their block function works on zmm registers and takes
     about as many instructions as at 4 lanes (c.vector_flags; without it GCC 12 split the 8-lane arithmetic into

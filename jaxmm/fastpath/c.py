@@ -246,8 +246,9 @@ def _cpu_tag() -> str:
 
 def lane_widths(flags: str | None = None) -> tuple[int, ...]:
     """The rollouts-per-vector (BLK) worth trying on this CPU, by its widest float64 SIMD registers: AVX-512 (8
-    lanes) tries 4 and 8 (a value in one zmm register, or in one ymm: 4 was faster on an AVX-512 Xeon in session 4,
-    before the 8-lane builds got :func:`vector_flags`, so measured per kernel, see choose_lanes); AVX/AVX2 (4
+    lanes) tries 4 and 8 (a value in one zmm register, or in one ymm; timed per loop and path, :func:`build_tuned`:
+    on an AVX-512 AMD EPYC a batch ran 1.6-1.7x faster per rollout at 8, a single rollout up to 1.28x faster at 4;
+    4 was faster on an AVX-512 Xeon in session 4, before the 8-lane builds got :func:`vector_flags`); AVX/AVX2 (4
     lanes) uses 4 (8, two registers per value, measured 3x slower: spills; 2 measured 1.8x slower); 128-bit SIMD
     (SSE2, NEON) tries 2 and 4."""
     words = set((flags if flags is not None else cpu_flags()).replace(":", " ").split())
@@ -267,8 +268,10 @@ def vector_flags(blk: int) -> tuple[str, ...]:
     get ``-mprefer-vector-width=512``: GCC's tuning for AVX-512 CPUs prefers 256 bits and then splits much of the
     vector extensions' arithmetic and mask logic into halves (the (nh,nh) dynamic block function built for
     ``-march=icelake-server`` at 8 lanes: 6518 instructions, 3274 with the flag, 3303 at 4 lanes; (nh,h) kinematic
-    for ``skylake-avx512``: 1725, 737 and 746; compiled, not run: no such CPU here, tests/test_fast.py). Where
-    there are no 512-bit registers the flag changes nothing (the same machine code on AVX2)."""
+    for ``skylake-avx512``: 1725, 737 and 746, tests/test_fast.py; run on an AVX-512 AMD EPYC, the 8-lane multi-step
+    kernels of a batch took 1.16-2.39x as long without it, ``benchmarks/steps_cost.py
+    --cflags=-mprefer-vector-width=256``, and computed other bits in three loops of four: fewer multiply-adds
+    contracted). Where there are no 512-bit registers the flag changes nothing (the same machine code on AVX2)."""
     if blk * 8 > 32 and platform.machine().lower() in ("x86_64", "amd64", "i386", "i686"):
         return ("-mprefer-vector-width=512",)
     return ()
