@@ -587,16 +587,17 @@ def build_tuned(kernels: str, name: str, directory: Path, cc: str | None, widths
         and isinstance(lanes, dict)
         and all(tuple(picks.get(p, ["?"])) in FLAG_CANDIDATES and lanes.get(p) in widths for p in paths)
     ):
-        chosen = [(lanes[p], tuple(picks[p])) for p in paths]  # remembered  # fmt: skip
+        chosen = [(lanes[p], tuple(picks[p])) for p in paths]  # remembered
         return {p: (lib, e, w) for p, lib, (w, e) in zip(paths, _build_all(source, name, directory, cc, chosen),
                                                          chosen, strict=True)}  # fmt: skip
-    candidates = [(w, e) for w in widths for e in FLAG_CANDIDATES]
-    if not is_gcc(cc):  # another compiler: _FLAGS alone (GCC's flags)
-        candidates = [(w, ()) for w in widths]
+    plain = [(w, ()) for w in widths]  # _FLAGS alone: for another compiler (the candidates are GCC's flags)
+    candidates = [(w, e) for w in widths for e in FLAG_CANDIDATES] if is_gcc(cc) else plain
     try:
         libs = _build_all(source, name, directory, cc, candidates)
     except BuildError:  # a compiler that rejects a candidate's flags: _FLAGS alone (which raises if that fails)
-        candidates = [(w, ()) for w in widths]
+        if candidates == plain:
+            raise
+        candidates = plain
         libs = _build_all(source, name, directory, cc, candidates)
     if len(candidates) == 1:
         return {p: (libs[0], (), widths[0]) for p in paths}
