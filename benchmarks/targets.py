@@ -29,8 +29,9 @@ init.theta_err) of (nh,nh) dynamic rollouts, ``--roa-t`` s at dt 1e-3, chunk_siz
 XLA caches off: derivation and compilation included), then warm ``--roa-rounds`` times (new directories, the
 closed form cached), each warm sweep in turn with the floor and with one ``Simulator`` batch of the same number
 of rollouts over the same time (what the sweep runner must not lose against), against the floor's time for the
-same number of rollout-steps. Last, the same sweep through the CLI, ``jaxmm sweep``, in fresh processes: cold,
-warm, and warm with ``--no-report`` (wall clock of everything a user waits for).
+same number of rollout-steps. Last, the same sweep through the CLI, ``jaxmm sweep``, in fresh processes (wall
+clock of everything a user waits for): cold once, then ``--roa-rounds`` rounds of a floor run, a warm sweep with
+the report and one with ``--no-report``, each against its round's floor (minimum and range printed).
 
 Times are wall clock; the CPU and its SIMD flags are printed. Machines change: compare only ratios from one run.
 """
@@ -153,27 +154,51 @@ def roa(n, t, rounds, directory, settings, widths):
                 warm_over_batch=out["warm_s"] / out["batch_s"])  # fmt: skip
 
 
-def cli(n, t, floor_s, directory):
+def roa_floor(n, t, directory, widths):
+    """A callable timing the floor once (the fastest width, best of 2 passes) on the n x n ROA sweep's rollouts
+    (batch n*n, 1000 steps, 2 threads), scaled to its t seconds at dt 1e-3: seconds."""
+    progs = floors("nhnh", "dynamic", directory, widths)
+    x0s = floor.initial_states(progs[0][0], n * n)
+    scale = round(t / 1e-3) / 1000
+    return lambda: scale * min(floor.run_floor(exe, gen.start(x0s), threads=2, steps=1000, reps=2, dt=1e-3)[0]
+                               for gen, exe in progs)  # fmt: skip
+
+
+def cli(n, t, rounds, floor_s, floor_once, directory):
     """The same sweep as a user runs it: ``jaxmm sweep FILE --out DIR`` in a fresh process (imports, JAX's start,
     loading the closed form and the C library, the store, compiling, the report with its re-run representative
-    rollouts: everything), wall clock. Cold: a new cache directory (``$JAXMM_CACHE_DIR``); warm: a second run on
-    it (the CLI keeps XLA's compiled programs there too), with the report and with ``--no-report``."""
+    rollouts: everything), wall clock. Cold: a new cache directory (``$JAXMM_CACHE_DIR``), once, against
+    ``floor_s``; warm: ``rounds`` rounds on that cache (the CLI keeps XLA's compiled programs there too), each a
+    fresh floor run (``floor_once``), a sweep with the report and one with ``--no-report``, each ratio against its
+    round's floor (the host's noise moves both within a round); minima and the ratios' range reported."""
     import subprocess
 
     spec = os.path.join(directory, "roa_cli.toml")
     with open(spec, "w") as f:
         f.write(ROA_SPEC.format(n=n, t=t))
     env = dict(os.environ, JAXMM_CACHE_DIR=os.path.join(directory, "cli_cache"))
-    out = {}
-    for label, extra in (("cold", []), ("warm", []), ("warm_no_report", ["--no-report"])):
+
+    def sweep(label, extra=()):
         cmd = [sys.executable, "-m", "jaxmm.cli", "sweep", spec, "--out", os.path.join(directory, f"cli_{label}"),
                "-q", *extra]  # fmt: skip
         t0 = time.perf_counter()
         done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        out[f"{label}_s"] = time.perf_counter() - t0
         if done.returncode:
             sys.exit(f"{' '.join(cmd)} failed (exit {done.returncode}):\n{done.stderr}")
-    return dict(out, **{f"{k[:-2]}_ratio": v / floor_s for k, v in out.items()})
+        return time.perf_counter() - t0
+
+    cold = sweep("cold")
+    out = dict(cold_s=cold, cold_ratio=cold / floor_s, rounds=[])
+    for r in range(rounds):
+        fl = floor_once()
+        w, nr = sweep(f"warm{r}"), sweep(f"warm_no_report{r}", ["--no-report"])
+        out["rounds"].append(dict(floor_s=fl, warm_s=w, warm_no_report_s=nr, warm_ratio=w / fl,
+                                  warm_no_report_ratio=nr / fl))  # fmt: skip
+    for k in ("warm", "warm_no_report"):
+        ratios = [x[f"{k}_ratio"] for x in out["rounds"]]
+        out.update({f"{k}_s": min(x[f"{k}_s"] for x in out["rounds"]), f"{k}_ratio": min(ratios),
+                    f"{k}_ratio_max": max(ratios)})  # fmt: skip
+    return out
 
 
 def main():
@@ -213,11 +238,12 @@ def main():
                   f"{r['cold_s']:.1f} s, floor {r['floor_s']:.1f} s -> warm {r['warm_ratio']:.2f}x, cold "
                   f"{r['cold_ratio']:.2f}x | the same rollouts as one Simulator batch {r['batch_s']:.1f} s "
                   f"({r['batch_ratio']:.2f}x): sweep / batch {r['warm_over_batch']:.2f}", flush=True)  # fmt: skip
-            c = cli(a.roa, a.roa_t, r["floor_s"], d)
+            c = cli(a.roa, a.roa_t, a.roa_rounds, r["floor_s"], roa_floor(a.roa, a.roa_t, d, widths), d)
             result["roa_cli"] = c
             print(f"`jaxmm sweep` of it, wall: cold {c['cold_s']:.1f} s ({c['cold_ratio']:.2f}x), warm "
-                  f"{c['warm_s']:.1f} s ({c['warm_ratio']:.2f}x), warm --no-report {c['warm_no_report_s']:.1f} s "
-                  f"({c['warm_no_report_ratio']:.2f}x the floor)", flush=True)  # fmt: skip
+                  f"{c['warm_s']:.1f} s ({c['warm_ratio']:.2f}-{c['warm_ratio_max']:.2f}x), warm --no-report "
+                  f"{c['warm_no_report_s']:.1f} s ({c['warm_no_report_ratio']:.2f}-{c['warm_no_report_ratio_max']:.2f}x"
+                  " the floor, each round against its own)", flush=True)  # fmt: skip
     result["cpu"] = info
     if a.json:
         with open(a.json, "w") as f:

@@ -430,6 +430,32 @@ def test_a_warm_xla_cache_gives_the_same_rollout(tmp_path):
         np.testing.assert_array_equal(first[k], second[k])
 
 
+def test_leave_runs_the_exit_handlers_flushes_and_keeps_the_status():
+    """:func:`jaxmm.cli.leave` (the console script's end, skipping the interpreter's teardown) still runs every
+    atexit handler, last registered first, delivers buffered output through a pipe and exits with the status."""
+    code = ("import atexit, sys\nfrom jaxmm import cli\natexit.register(print, 'registered first')\n"
+            "atexit.register(print, 'registered last')\nprint('buffered', end='')\nsys.stderr.write('err')\n"
+            "cli.leave(3)\nprint('not reached')\n")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout == "bufferedregistered last\nregistered first\n" and proc.stderr == "err"
+
+
+def test_python_m_jaxmm_cli_exits_with_the_commands_status(tmp_path):
+    """``python -m jaxmm.cli`` (what the console script runs: cli.run): a finished command's files and stdout
+    lines are all there with status 0; bad input is one error line with status 2."""
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "jaxmm.cli", "simulate", "--system", "nhh", "--t-final", "0.05", "--out", str(out)]
+    proc = subprocess.run([*argv, "-q"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    info = json.loads((out / "run.json").read_text())
+    assert f"trajectory: {out / 'trajectory.npz'}" in proc.stdout and info["n_steps"] == 50
+    bad = subprocess.run([*argv[:-2], "--t-final", "-1", "--out", str(tmp_path / "bad")], capture_output=True,
+                         text=True, timeout=300)  # fmt: skip
+    assert bad.returncode == 2 and bad.stderr.startswith("jaxmm: error: --t-final"), bad.stderr
+    assert not (tmp_path / "bad").exists()
+
+
 def test_core_does_not_import_matplotlib():
     code = "import sys, jaxmm, jaxmm.cli; sys.exit(1 if 'matplotlib' in sys.modules else 0)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -143,6 +143,33 @@ def test_report_re_runs_representative_rollouts(sweep, capsys):
     assert page.count("data:image/png;base64,") == md.count("![")
 
 
+def test_sweep_compiles_the_report_re_runs_while_computing(tmp_path, monkeypatch):
+    """``jaxmm sweep`` builds the report's re-run Simulator while its chunks compute (cli.sweep.warm_reruns, two
+    chunks: one per device thread where there are two): the re-runs then use it, traced once, and write the same
+    trajectories, bit for bit, as a later ``jaxmm report`` that builds its own."""
+    from jaxmm.cli import sweep as cli_sweep
+
+    path = tmp_path / "s.toml"
+    path.write_text(SPEC.replace("chunk_size = 4", "chunk_size = 2"))
+    out, seen = tmp_path / "sw", []
+    real = cli_sweep.warm_reruns
+
+    def warm(spec, ctx, sims):
+        real(spec, ctx, sims)
+        seen.append(sims)
+
+    monkeypatch.setattr(cli_sweep, "warm_reruns", warm)
+    assert cli.main(["sweep", str(path), "--out", str(out), "-q"]) == 0
+    [sims] = seen
+    [(key, sim)] = sims.items()  # the re-runs found the warmed one under their own key: no other was built
+    assert sim.n_traces == 1 and key[1] == cli.inspect.SAVE_DT
+    base = out / "report" / "rollouts"
+    first = {p.parent.name: p.read_bytes() for p in base.glob("*/trajectory.npz")}
+    assert first  # (this sweep has one pick: its worst)
+    assert cli.main(["report", str(out), "-q"]) == 0
+    assert {p.parent.name: p.read_bytes() for p in base.glob("*/trajectory.npz")} == first
+
+
 # --- trajectory figures ------------------------------------------------------------------------------------
 def _view(mode="dynamic", flags=None, spike=True):
     from jaxmm.report.figures import TrajectoryView

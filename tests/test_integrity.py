@@ -224,6 +224,43 @@ def test_a_shard_losing_the_race_joins(tmp_path, monkeypatch):
     assert store.dir == out and (out / "spec.toml").read_text() == spec.text
 
 
+def test_a_new_store_is_built_while_the_first_chunks_compute(done, tmp_path):
+    """run_sweep into a new directory builds the store once the chunks are under way (that its set-up overlaps
+    them is timing, not checked here), before any chunk is written; ``meanwhile`` runs once, after it, in the
+    calling thread; the store equals, bit for bit, one created before computing (--resume into an empty store)."""
+    import threading
+
+    from jaxmm.studies.sweep.run import run_sweep
+
+    spec, out, seen = done["spec"], tmp_path / "new", []
+    caller = threading.current_thread()
+
+    def meanwhile():
+        seen.append(((out / "spec.toml").is_file(), sorted(p.name for p in (out / "chunks").iterdir()),
+                     threading.current_thread() is caller))  # fmt: skip
+
+    run_sweep(spec, out, progress=False, meanwhile=meanwhile)
+    assert seen == [(True, [], True)]
+    first = tmp_path / "first"  # the store made before any chunk runs: an empty one, then --resume
+    SweepStore.create_or_resume(first, spec, resume=False, dt_used=done["ds"].attrs["dt_used"])
+    run_sweep(spec, first, progress=False, resume=True)
+    assert_bit_identical(out, first)
+    assert_bit_identical(out, done["out"])
+
+
+def test_losing_the_creation_race_while_computing_is_refused_and_writes_nothing(tmp_path, monkeypatch):
+    """The store of a new directory is built after the chunks start: where another process created it in the
+    meantime, the sweep is refused as before (InputError saying --resume) and writes no chunk into the other's."""
+    from jaxmm.studies.sweep.run import run_sweep
+
+    spec, out = parse_spec(SPEC, "s.toml"), tmp_path / "out"
+    _racing(monkeypatch, out, spec)
+    with pytest.raises(InputError, match="just created by another process running the same sweep; pass --resume"):
+        run_sweep(spec, out, progress=False)
+    assert list((out / "chunks").iterdir()) == [] and not (out / "COMPLETE").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["out"], "the loser's skeleton was left behind"
+
+
 @pytest.mark.slow
 def test_two_identical_sweeps_started_at_once(tmp_path):
     """Two real processes into one new directory: one runs, the other is refused (exit 2), whoever wins."""

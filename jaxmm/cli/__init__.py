@@ -19,11 +19,17 @@ cache; the settings are then passed down. Bad input (:class:`jaxmm.InputError`) 
 one line ``jaxmm: error: ...`` with exit status 2, before any computation and before
 anything is written; argparse's usage errors also exit with 2. Progress goes to
 stderr, results and file locations to stdout.
+
+The console script and ``python -m jaxmm.cli`` call :func:`run`: :func:`main`, the
+exit handlers, then ``os._exit`` (see :func:`leave` for why); library code and the
+tests call :func:`main`, which returns.
 """
 
 from __future__ import annotations
 
 import argparse
+import atexit
+import os
 import sys
 
 from .. import __version__
@@ -80,4 +86,26 @@ def main(argv=None) -> int:
         return 1
 
 
-__all__ = ["main", "build_parser"]
+def leave(status: int):
+    """End the process with ``status`` once the exit handlers have run, without the interpreter's teardown.
+
+    Why: after the handlers (zarr's event loop, Dask's pools, tqdm's monitor, JAX's own), CPython's finalisation
+    (freeing XLA's clients, compiled programs and every module) took 0.9-1.0 s of each ``jaxmm sweep`` here
+    (BENCHMARKS.md, session 14) and leaves nothing behind: every file jaxmm writes is complete and closed before
+    :func:`main` returns (:mod:`jaxmm.io` writes atomically), and stdout and stderr are flushed here."""
+    atexit._run_exitfuncs()  # what the interpreter would run first (CPython; LIFO, each handler's errors printed)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (jaxmm ... | head) or stream: nothing left to deliver
+            pass
+    os._exit(0 if status is None else int(status))
+
+
+def run() -> None:
+    """The ``jaxmm`` console script: :func:`main`, then :func:`leave` with its status (an unexpected exception
+    propagates, with the interpreter's usual exit)."""
+    leave(main())
+
+
+__all__ = ["main", "build_parser", "run", "leave"]

@@ -1,5 +1,5 @@
 """``python -m jaxmm.cli ...``: the same as the ``jaxmm`` console script."""
 
-from . import main
+from . import run
 
-raise SystemExit(main())
+run()

@@ -23,6 +23,7 @@ from ..errors import InputError
 from ._common import PROG, add_command, check_out_dir, number, positive
 
 SAMPLE = "sample"
+SAVE_DT = 0.01  # s, the saved trajectory's interval (--save-dt; the report's re-runs use it too)
 
 
 def add_parser(sub):
@@ -43,7 +44,7 @@ def add_parser(sub):
     )
     p.add_argument("--exact", action="store_true", help="require grid values (default: the nearest one)")
     p.add_argument(
-        "--save-dt", type=number(float), default=0.01, metavar="S", help="interval of the saved trajectory, s"
+        "--save-dt", type=number(float), default=SAVE_DT, metavar="S", help="interval of the saved trajectory, s"
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (created if needed)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages on stderr")
@@ -134,7 +135,18 @@ def _values_text(vals) -> str:
     return ", ".join(v) if len(v) <= 12 else f"{', '.join(v[:5])}, ..., {', '.join(v[-3:])}"
 
 
-def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False, save_dt: float = 0.01,
+def rerun_simulator(spec, dt: float, save_dt: float, ctx):
+    """The Simulator that re-runs rollouts of the sweep ``spec`` at step ``dt``, saving every ``save_dt`` s: the
+    sweep's configuration (:func:`jaxmm.studies.sweep.run.make_simulator`'s) with a trajectory kept."""
+    from ..simulate import Simulator
+
+    return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=save_dt,
+                     coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
+                     frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype, rhs=spec.rhs,
+                     backend=ctx.settings.backend, settings=ctx.settings, log=ctx.log)  # fmt: skip
+
+
+def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False, save_dt: float = SAVE_DT,
                     command=None, sims: dict | None = None, only_figures=None, results=None) -> dict:  # fmt: skip
     """Re-run the rollout of the sweep in ``sweep_dir`` at ``at`` ({key: value}) and write it into ``out``
     (see the module docstring); returns :func:`jaxmm.cli.simulate.write_run`'s result plus ``at`` (the
@@ -148,7 +160,6 @@ def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False,
     from ..io import json_safe
     from ..outcomes import NO_OUTCOME, outcome_name
     from ..scenarios import apply_overrides
-    from ..simulate import Simulator
     from ..studies.sweep.store import SweepStore, open_results
     from .simulate import write_run
 
@@ -167,11 +178,7 @@ def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False,
     positive("--save-dt", save_dt)
     sims = {} if sims is None else sims
     if (dt, save_dt) not in sims:
-        sims[dt, save_dt] = Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=save_dt,
-                                      coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
-                                      frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype,
-                                      rhs=spec.rhs, backend=ctx.settings.backend, settings=ctx.settings,
-                                      log=ctx.log)  # fmt: skip
+        sims[dt, save_dt] = rerun_simulator(spec, dt, save_dt, ctx)
     sim = sims[dt, save_dt]
     check_out_dir(out)
     chosen = {a.key: float(a.values[i]) for a, i in zip(spec.axes, pos, strict=False)}

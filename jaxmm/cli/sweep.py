@@ -141,6 +141,8 @@ def run(args, ctx) -> int:
         said = "; ".join(f"{t} in {n} of {spec.n_runs} rollouts" for t, n in violations.items())
         ctx.say(f"gains outside the sufficient conditions of {THEOREMS[spec.system]} (allowed; each rollout's are "
                 f"stored in conditions_violated): {said}")  # fmt: skip
+    sims: dict = {}  # the report's re-run Simulators, compiled while the chunks compute (warm_reruns)
+    warm = None if args.no_report or args.no_rollouts or shard is not None else (lambda: warm_reruns(spec, ctx, sims))
     try:
         if args.scheduler is not None:
             from ..studies.sweep.dist import ClusterError, run_sweep_dask
@@ -168,6 +170,7 @@ def run(args, ctx) -> int:
                 shard=shard,
                 settings=ctx.settings,
                 log=ctx.log,
+                meanwhile=warm,
             )
     except KeyboardInterrupt:
         from ..studies.sweep.store import SweepStore
@@ -196,8 +199,43 @@ def run(args, ctx) -> int:
             "gathered by the client"
         )
     if not args.no_report:
-        return render(args.out, ctx, rollouts=not args.no_rollouts)
+        return render(args.out, ctx, rollouts=not args.no_rollouts, sims=sims)
     return 0
+
+
+def warm_reruns(spec, ctx, sims: dict) -> None:
+    """Compile and load what the report's representative re-runs need, into ``sims`` (their Simulator, as
+    :func:`rerun_representatives` keys it): the rollout and its signals traced and compiled on the sweep's first
+    run, its error figure drawn once (matplotlib, its fonts) into a scratch directory.
+
+    ``jaxmm sweep`` has run_sweep call this while the chunks compute, on the thread that only waits for them:
+    about a second of the report's start then overlaps the sweep (BENCHMARKS.md, session 14). A fixed step only
+    (with dt = "auto" each pick has its own). Never raises: what fails here fails again in the re-run itself,
+    which says so; the sweep must not lose its chunks to it."""
+    if spec.dt == "auto":
+        return
+    import dataclasses
+    import tempfile
+    import warnings
+
+    from ..scenarios import apply_overrides
+    from ..simulate import step_plan
+    from .inspect import SAVE_DT, rerun_simulator
+    from .simulate import write_run
+
+    quiet = dataclasses.replace(ctx, quiet=True)
+    dt = step_plan(spec.t_final, spec.dt, None)[1]  # the step the sweep runs and stores (make_simulator's)
+    try:
+        with warnings.catch_warnings():  # the first run's numerics are the sweep's to report, not the warm-up's
+            warnings.simplefilter("ignore")
+            sim = sims.setdefault((dt, SAVE_DT), rerun_simulator(spec, dt, SAVE_DT, quiet))
+            sc = apply_overrides(spec.baseline(), spec.system, spec.overrides(0))
+            res = sim.run(x0=sc.x0, gains=sc.gains, plant=sc.plant, nominal=sc.nominal, task=sc.task)
+            with tempfile.TemporaryDirectory() as tmp:
+                write_run(Path(tmp), sim=sim, res=res, sc=sc, title="warm-up", info={}, ctx=quiet,
+                          only_figures=("errors.png",))  # fmt: skip
+    except Exception:  # noqa: BLE001 - see the docstring
+        pass
 
 
 def _merge(args, ctx) -> int:
@@ -217,23 +255,24 @@ def _merge(args, ctx) -> int:
     return 0
 
 
-def render(out: Path, ctx=None, rollouts: bool = True) -> int:
-    """Open the finished sweep in ``out``, re-run its representative rollouts (unless ``rollouts`` is False)
-    and write its report into ``out/report/``."""
+def render(out: Path, ctx=None, rollouts: bool = True, sims: dict | None = None) -> int:
+    """Open the finished sweep in ``out``, re-run its representative rollouts (unless ``rollouts`` is False;
+    ``sims``: Simulators already built for them, :func:`warm_reruns`) and write its report into ``out/report/``."""
     from ..report.render import render_report
     from ..studies.sweep.store import open_results
 
     ds = open_results(out)
-    done = rerun_representatives(ds, out, ctx) if rollouts and ctx is not None else None
+    done = rerun_representatives(ds, out, ctx, sims) if rollouts and ctx is not None else None
     info = render_report(ds, out, rollouts=done)
     print(f"report: {info['html']}")
     return 0
 
 
-def rerun_representatives(ds, out: Path, ctx) -> list:
+def rerun_representatives(ds, out: Path, ctx, sims: dict | None = None) -> list:
     """Re-run the report's representative rollouts (:func:`jaxmm.report.maps.representative_runs`) with
     ``jaxmm inspect``'s code into ``out/report/rollouts/<name>/`` (trajectory.npz, run.json and the error
-    figure the report embeds; the command in the report draws every figure); returns what the report embeds."""
+    figure the report embeds; the command in the report draws every figure); returns what the report embeds.
+    ``sims``: {(dt, save_dt): Simulator} shared by the re-runs (one compilation for all), filled as needed."""
     import dataclasses
     import shutil
 
@@ -246,7 +285,7 @@ def rerun_representatives(ds, out: Path, ctx) -> list:
         return []
     base = out / REPORT_DIR / "rollouts"
     shutil.rmtree(base, ignore_errors=True)  # rollouts of an earlier rendering may be other picks
-    done, sims = [], {}
+    done, sims = [], {} if sims is None else sims
     ctx.say(f"re-running {len(picks)} representative rollouts ({', '.join(p['name'] for p in picks)}) into {base}")
     for p in picks:
         d = base / p["name"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -115,7 +116,7 @@ def n_runs_in(spec: SweepSpec, chunks) -> int:
     return sum(spec.chunk_slice(i).stop - spec.chunk_slice(i).start for i in chunks)
 
 
-def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo):
+def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo, meanwhile=None):
     """Yield (i, metrics) for the chunks ``todo``, as they finish.
 
     With several CPU host devices (:mod:`jaxmm.host_devices`) each device runs
@@ -123,13 +124,17 @@ def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo):
     its numbers then depend only on the sweep file (one compiled batch shape
     on one device), bit for bit the same as a single-device run or a Dask
     worker (a batch split over devices differs in the last bits).
-    The store is written by the caller, in this thread.
+    The store is written by the caller, in this thread. ``meanwhile`` (no arguments) is called in this thread
+    before the first chunk is yielded: once the device threads have their chunks, or, with one device, before
+    the first is computed (nothing runs beside it then).
     """
     import jax
 
     devices = jax.devices()
     if len(devices) < 2 or devices[0].platform != "cpu" or len(todo) < 2:
         auto_sims: dict = {}
+        if todo and meanwhile is not None:
+            meanwhile()
         for i in todo:
             yield i, run_chunk(spec, sim, i, auto_sims)
         return
@@ -153,6 +158,8 @@ def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo):
     pool = ThreadPoolExecutor(max_workers=len(devices), initializer=claim, thread_name_prefix="jaxmm-device")
     try:
         futures = [pool.submit(work, i) for i in todo]
+        if meanwhile is not None:
+            meanwhile()
         for fut in as_completed(futures):
             yield fut.result()
     finally:
@@ -161,7 +168,7 @@ def _chunks_over_devices(spec: SweepSpec, sim: Simulator, todo):
 
 def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool = True,
               shard: tuple[int, int] | None = None, settings: Settings | None = None,
-              log=None) -> SweepStore:  # fmt: skip
+              log=None, meanwhile=None) -> SweepStore:  # fmt: skip
     """Run every chunk not yet in the store, then mark the store complete.
 
     Chunks are written as they finish; an interruption loses at most the
@@ -172,20 +179,40 @@ def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool 
     needed), skips its chunks already there, and leaves marking the store
     complete to :func:`merge_sweep`, run once every shard has finished.
     ``settings`` (a :class:`jaxmm.Settings`) and ``log`` (progress messages) go to the Simulator.
+
+    ``meanwhile``: work for this thread while the chunks compute on the host devices' threads (it waits for
+    them anyway; with one device it runs before the first chunk, see :func:`_chunks_over_devices`), e.g.
+    compiling what comes after the sweep (``jaxmm sweep``: the report's re-runs); called once, after a new
+    store is created, also when no chunk is left to do. Its exceptions propagate, losing the chunks in flight
+    as an interruption does; catch what must not stop the sweep.
     """
     from tqdm import tqdm
 
     check_budget(spec, out_dir, n_parallel=_n_parallel())
     sim = make_simulator(spec, settings=settings, log=log)
     kind = prepare_fields(spec, sim)
-    store = SweepStore.create_or_resume(out_dir, spec, resume=resume, dt_used=sim.dt, join=shard is not None,
-                                        rhs_kind=kind)  # fmt: skip
+    create = dict(resume=resume, dt_used=sim.dt, join=shard is not None, rhs_kind=kind)
     mine = range(spec.n_chunks) if shard is None else shard_chunks(spec.n_chunks, *shard)
-    if shard is not None:
-        store.record_shards(shard[1])
-    repair(store, mine, log)
-    done = store.done()
+    out = Path(out_dir)
+    if shard is None and (not out.exists() or (out.is_dir() and not any(out.iterdir()))):
+        # A new store (every chunk to do) is built while the first chunks compute, before any is written: its
+        # set-up (importing xarray, writing the empty arrays) took 0.9 s of a 16 s sweep here (session 14).
+        store, done = None, set()
+    else:
+        store = SweepStore.create_or_resume(out, spec, **create)
+        if shard is not None:
+            store.record_shards(shard[1])
+        repair(store, mine, log)
+        done = store.done()
     todo = [i for i in mine if i not in done]
+
+    def while_computing():
+        nonlocal store
+        if store is None:  # refused (InputError) where another process created a store here meanwhile
+            store = SweepStore.create_or_resume(out, spec, **create)
+        if meanwhile is not None:
+            meanwhile()
+
     desc = f"{spec.system} {spec.mode}" + (f" shard {shard[0]}/{shard[1]}" if shard else "")
     bar = tqdm(total=n_runs_in(spec, mine), initial=n_runs_in(spec, set(mine) & done), unit="rollout",
                disable=not progress, file=sys.stderr, desc=desc, dynamic_ncols=True)  # fmt: skip
@@ -193,10 +220,12 @@ def run_sweep(spec: SweepSpec, out_dir, *, resume: bool = False, progress: bool 
     try:
         if todo:
             bar.set_postfix_str("compiling")
-        for i, metrics in _chunks_over_devices(spec, sim, todo):
+        for i, metrics in _chunks_over_devices(spec, sim, todo, while_computing):
             store.write_chunk(i, metrics)
             bar.update(len(metrics["outcome"]))
             bar.set_postfix_str(f"chunk {i + 1}/{spec.n_chunks}")
+        if not todo:
+            while_computing()
     finally:
         bar.close()
     if shard is None:
