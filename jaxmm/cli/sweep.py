@@ -224,11 +224,15 @@ def warm_reruns(spec, ctx, sims: dict) -> None:
     from .simulate import write_run
 
     quiet = dataclasses.replace(ctx, quiet=True)
-    dt = step_plan(spec.t_final, spec.dt, None)[1]  # the step the sweep runs and stores (make_simulator's)
+    key = (step_plan(spec.t_final, spec.dt, None)[1], SAVE_DT)  # the step the sweep runs and stores (its dt)
     try:
-        with warnings.catch_warnings():  # the first run's numerics are the sweep's to report, not the warm-up's
+        # The process's warning filters, for a moment: the first run's numerics are the sweep's to report (its
+        # device threads' Simulator warns about nothing itself, warn_numerics=False).
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sim = sims.setdefault((dt, SAVE_DT), rerun_simulator(spec, dt, SAVE_DT, quiet))
+            if key not in sims:
+                sims[key] = rerun_simulator(spec, key[0], SAVE_DT, quiet)
+            sim = sims[key]
             sc = apply_overrides(spec.baseline(), spec.system, spec.overrides(0))
             res = sim.run(x0=sc.x0, gains=sc.gains, plant=sc.plant, nominal=sc.nominal, task=sc.task)
             with tempfile.TemporaryDirectory() as tmp:
