@@ -170,6 +170,23 @@ def test_sweep_compiles_the_report_re_runs_while_computing(tmp_path, monkeypatch
     assert {p.parent.name: p.read_bytes() for p in base.glob("*/trajectory.npz")} == first
 
 
+def test_no_warm_up_for_a_step_chosen_per_rollout_or_a_long_rollout(monkeypatch):
+    """warm_reruns builds nothing where the re-runs' step is each pick's own (dt = "auto") or where one rollout
+    has more than WARM_MAX_STEPS steps (the extra rollout would cost more than the compile it saves)."""
+    from jaxmm.cli import sweep as cli_sweep
+    from jaxmm.cli._common import Context
+    from jaxmm.runtime import Settings
+    from jaxmm.studies.sweep import parse_spec
+
+    ctx = Context(argv=[], settings=Settings(), quiet=True)
+    auto, sims = parse_spec(SPEC.replace("dt = 1e-2", 'dt = "auto"'), "a.toml"), {}
+    cli_sweep.warm_reruns(auto, ctx, sims)
+    assert sims == {}
+    monkeypatch.setattr(cli_sweep, "WARM_MAX_STEPS", 49)  # SPEC: 0.5 s at dt 1e-2, 50 steps
+    cli_sweep.warm_reruns(parse_spec(SPEC, "s.toml"), ctx, sims)
+    assert sims == {}
+
+
 # --- trajectory figures ------------------------------------------------------------------------------------
 def _view(mode="dynamic", flags=None, spike=True):
     from jaxmm.report.figures import TrajectoryView

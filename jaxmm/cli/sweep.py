@@ -16,6 +16,9 @@ from ..errors import InputError
 from ..runtime import DEVICES
 from ._common import add_command, check_out_dir, error
 
+# The warm-up (warm_reruns) runs one rollout more than the report does: only where that is cheap, at most this many
+# steps (a batch-1 rollout costs 0.45-1.6 us per step on the EPYC of BENCHMARKS.md session 14: under 0.35 s).
+WARM_MAX_STEPS = 200_000
 NO_ROLLOUTS_HELP = ("do not re-run the report's representative rollouts (best, worst, one on each side of a boundary) "
                     "into DIR/report/rollouts/; the report then lists the commands that would")  # fmt: skip
 
@@ -210,16 +213,18 @@ def warm_reruns(spec, ctx, sims: dict) -> None:
 
     ``jaxmm sweep`` has run_sweep call this while the chunks compute, on the thread that only waits for them:
     about a second of the report's start then overlaps the sweep (BENCHMARKS.md, session 14). A fixed step only
-    (with dt = "auto" each pick has its own). Never raises: what fails here fails again in the re-run itself,
+    (with dt = "auto" each pick has its own) and rollouts of at most :data:`WARM_MAX_STEPS` steps (a longer one
+    would cost more than the compile it saves). Never raises: what fails here fails again in the re-run itself,
     which says so; the sweep must not lose its chunks to it."""
-    if spec.dt == "auto":
+    from ..simulate import step_plan
+
+    if spec.dt == "auto" or step_plan(spec.t_final, spec.dt, None)[0] > WARM_MAX_STEPS:
         return
     import dataclasses
     import tempfile
     import warnings
 
     from ..scenarios import apply_overrides
-    from ..simulate import step_plan
     from .inspect import SAVE_DT, rerun_simulator
     from .simulate import write_run
 
