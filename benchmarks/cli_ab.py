@@ -19,25 +19,11 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 import targets  # noqa: E402  (the ROA spec and floor; imports jaxmm, which the floor's code generator needs)
-
-
-def sweep(spec, out, tree, cache, extra) -> float:
-    """Wall seconds of one ``jaxmm sweep`` in a fresh process importing ``tree``'s jaxmm."""
-    env = dict(os.environ, PYTHONPATH=os.path.abspath(tree), JAXMM_CACHE_DIR=cache)
-    t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "jaxmm.cli", "sweep", spec, "--out", out, "-q", *extra], env=env,
-                          capture_output=True, text=True, cwd=tempfile.gettempdir())  # fmt: skip
-    wall = time.perf_counter() - t0
-    if done.returncode:
-        sys.exit(f"jaxmm sweep with {tree} failed (exit {done.returncode}):\n{done.stderr[-3000:]}")
-    return wall
 
 
 def main():
@@ -71,7 +57,7 @@ def main():
         def once(label, path):
             run[label] += 1
             out = os.path.join(d, f"out_{label}_{run[label]}")
-            return sweep(spec, out, path, os.path.join(d, f"cache_{label}"), extra)
+            return targets.cli_sweep(spec, out, os.path.join(d, f"cache_{label}"), extra, tree=path)
 
         for label, path in trees:
             print(f"warming {label}'s caches: {once(label, path):.1f} s", flush=True)

@@ -164,6 +164,25 @@ def roa_floor(n, t, directory, widths):
                                for gen, exe in progs)  # fmt: skip
 
 
+def cli_sweep(spec, out, cache, extra=(), tree=None) -> float:
+    """Wall seconds of one ``jaxmm sweep SPEC --out OUT -q [extra]`` in a fresh process, ``$JAXMM_CACHE_DIR`` =
+    ``cache``; ``tree``: a source tree whose ``jaxmm`` it imports (``PYTHONPATH``, run from a temporary directory so
+    the current one's package does not shadow it), else the installed one. Exits naming the command on failure."""
+    import subprocess
+
+    env = dict(os.environ, JAXMM_CACHE_DIR=cache)
+    if tree is not None:
+        env["PYTHONPATH"] = os.path.abspath(tree)
+    cmd = [sys.executable, "-m", "jaxmm.cli", "sweep", spec, "--out", out, "-q", *extra]
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                          cwd=tempfile.gettempdir() if tree is not None else None)  # fmt: skip
+    wall = time.perf_counter() - t0
+    if done.returncode:
+        sys.exit(f"{' '.join(cmd)} failed (exit {done.returncode}):\n{done.stderr[-3000:]}")
+    return wall
+
+
 def cli(n, t, rounds, floor_s, floor_once, directory):
     """The same sweep as a user runs it: ``jaxmm sweep FILE --out DIR`` in a fresh process (imports, JAX's start,
     loading the closed form and the C library, the store, compiling, the report with its re-run representative
@@ -171,21 +190,13 @@ def cli(n, t, rounds, floor_s, floor_once, directory):
     ``floor_s``; warm: ``rounds`` rounds on that cache (the CLI keeps XLA's compiled programs there too), each a
     fresh floor run (``floor_once``), a sweep with the report and one with ``--no-report``, each ratio against its
     round's floor (the host's noise moves both within a round); minima and the ratios' range reported."""
-    import subprocess
-
     spec = os.path.join(directory, "roa_cli.toml")
     with open(spec, "w") as f:
         f.write(ROA_SPEC.format(n=n, t=t))
-    env = dict(os.environ, JAXMM_CACHE_DIR=os.path.join(directory, "cli_cache"))
+    cache = os.path.join(directory, "cli_cache")
 
     def sweep(label, extra=()):
-        cmd = [sys.executable, "-m", "jaxmm.cli", "sweep", spec, "--out", os.path.join(directory, f"cli_{label}"),
-               "-q", *extra]  # fmt: skip
-        t0 = time.perf_counter()
-        done = subprocess.run(cmd, env=env, capture_output=True, text=True)
-        if done.returncode:
-            sys.exit(f"{' '.join(cmd)} failed (exit {done.returncode}):\n{done.stderr}")
-        return time.perf_counter() - t0
+        return cli_sweep(spec, os.path.join(directory, f"cli_{label}"), cache, extra)
 
     cold = sweep("cold")
     out = dict(cold_s=cold, cold_ratio=cold / floor_s, rounds=[])

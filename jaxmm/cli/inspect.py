@@ -137,13 +137,11 @@ def _values_text(vals) -> str:
 
 def rerun_simulator(spec, dt: float, save_dt: float, ctx):
     """The Simulator that re-runs rollouts of the sweep ``spec`` at step ``dt``, saving every ``save_dt`` s: the
-    sweep's configuration (:func:`jaxmm.studies.sweep.run.make_simulator`'s) with a trajectory kept."""
-    from ..simulate import Simulator
+    sweep's configuration (:func:`jaxmm.studies.sweep.run.spec_simulator`) with a trajectory kept, warning
+    about its numerics as ``jaxmm simulate`` does."""
+    from ..studies.sweep.run import spec_simulator
 
-    return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=save_dt,
-                     coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
-                     frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype, rhs=spec.rhs,
-                     backend=ctx.settings.backend, settings=ctx.settings, log=ctx.log)  # fmt: skip
+    return spec_simulator(spec, dt, ctx.settings, ctx.log, save_dt=save_dt, shard=True, warn_numerics=True)
 
 
 def inspect_rollout(sweep_dir, at: dict, out: Path, ctx, *, exact: bool = False, save_dt: float = SAVE_DT,

@@ -218,7 +218,10 @@ def warm_reruns(spec, ctx, sims: dict) -> None:
     which says so; the sweep must not lose its chunks to it."""
     from ..simulate import step_plan
 
-    if spec.dt == "auto" or step_plan(spec.t_final, spec.dt, None)[0] > WARM_MAX_STEPS:
+    if spec.dt == "auto":
+        return
+    n_steps, dt, _ = step_plan(spec.t_final, spec.dt, None)  # the steps the sweep runs, the dt it stores
+    if n_steps > WARM_MAX_STEPS:
         return
     import dataclasses
     import tempfile
@@ -229,14 +232,14 @@ def warm_reruns(spec, ctx, sims: dict) -> None:
     from .simulate import write_run
 
     quiet = dataclasses.replace(ctx, quiet=True)
-    key = (step_plan(spec.t_final, spec.dt, None)[1], SAVE_DT)  # the step the sweep runs and stores (its dt)
+    key = (dt, SAVE_DT)
     try:
         # The process's warning filters, for a moment: the first run's numerics are the sweep's to report (its
         # device threads' Simulator warns about nothing itself, warn_numerics=False).
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if key not in sims:
-                sims[key] = rerun_simulator(spec, key[0], SAVE_DT, quiet)
+                sims[key] = rerun_simulator(spec, dt, SAVE_DT, quiet)
             sim = sims[key]
             sc = apply_overrides(spec.baseline(), spec.system, spec.overrides(0))
             res = sim.run(x0=sc.x0, gains=sc.gains, plant=sc.plant, nominal=sc.nominal, task=sc.task)

@@ -21,12 +21,18 @@ from .store import IncompleteError, SweepStore, corrupt_message, incomplete_mess
 def make_simulator(spec: SweepSpec, dt: float | None = None, settings: Settings | None = None, log=None) -> Simulator:
     """The summaries-only simulator of a sweep (no trajectory is kept); ``dt`` overrides spec.dt."""
     dt = dt if dt is not None else (spec.dt_max if spec.dt == "auto" else spec.dt)
+    return spec_simulator(spec, dt, settings, log, save_dt=None, shard=False, warn_numerics=False)
+
+
+def spec_simulator(spec: SweepSpec, dt: float, settings: Settings | None, log, **options) -> Simulator:
+    """A Simulator of the sweep ``spec``'s configuration at step ``dt``; ``options``: the rest of its arguments
+    (``save_dt``, ``shard``, ``warn_numerics``). The one place that maps a sweep file onto a Simulator: the sweep's
+    own (:func:`make_simulator`) and ``jaxmm inspect``'s re-runs (``jaxmm.cli.inspect.rerun_simulator``)."""
     settings = settings or Settings()
-    return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, save_dt=None,
-                     coriolis=spec.coriolis, correction=spec.correction, summary=spec.summary,
-                     frenet_tol=spec.frenet_tol, singular_tol=spec.singular_tol, dtype=spec.dtype,
-                     rhs=spec.rhs, backend=settings.backend, shard=False, settings=settings, log=log,
-                     warn_numerics=False)  # fmt: skip
+    return Simulator(spec.system, t_final=spec.t_final, dt=dt, mode=spec.mode, coriolis=spec.coriolis,
+                     correction=spec.correction, summary=spec.summary, frenet_tol=spec.frenet_tol,
+                     singular_tol=spec.singular_tol, dtype=spec.dtype, rhs=spec.rhs, backend=settings.backend,
+                     settings=settings, log=log, **options)  # fmt: skip
 
 
 def prepare_fields(spec: SweepSpec, sim: Simulator):
